@@ -1,0 +1,53 @@
+"""Pure-functional JAX particle environments of the MAAC paper.
+
+>>> env = envs_jax.make("ctc")            # 8 agents: 6 collectors, 2 deposits
+>>> obs, state = env.reset(key)
+>>> obs, state, reward, done, info = env.step(key, state, actions)
+
+``make(name, **sizes)`` builds a scenario; ``TimeLimit(env)`` adds the
+episode time limit with auto-reset.
+"""
+from __future__ import annotations
+
+from envs_jax.base import TimeLimit, TimeLimitState
+from envs_jax.coop_nav import CooperativeNavigation, CoopNavState
+from envs_jax.core import WorldParams
+from envs_jax.ctc import CooperativeTreasureCollection, CTCState, make_ctc
+from envs_jax.rover_tower import RoverTower, RoverTowerState
+
+_REGISTRY = {
+    "ctc": make_ctc,
+    "rover_tower": RoverTower,
+    "coop_nav": CooperativeNavigation,
+}
+# The reference code's scenario names are accepted as aliases.
+_ALIASES = {
+    "fullobs_collect_treasure": "ctc",
+    "multi_speaker_listener": "rover_tower",
+    "simple_spread": "coop_nav",
+}
+
+ENV_NAMES = tuple(_REGISTRY)
+
+
+def make(name: str, **params):
+    """Builds a scenario by name (``ctc``, ``rover_tower``, ``coop_nav``).
+
+    Keyword arguments are the scenario's sizes, e.g. ``make("ctc", n_agents=12)``
+    or ``make("rover_tower", n_pairs=2)``.  Unknown names and bad sizes raise
+    ``ValueError``.
+    """
+    key = _ALIASES.get(name, name)
+    if key not in _REGISTRY:
+        raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(ENV_NAMES)}")
+    try:
+        return _REGISTRY[key](**params)
+    except TypeError as e:  # an unknown keyword
+        raise ValueError(f"bad parameters for environment {key!r}: {e}") from None
+
+
+__all__ = [
+    "make", "ENV_NAMES", "TimeLimit", "TimeLimitState", "WorldParams",
+    "CooperativeTreasureCollection", "CTCState", "RoverTower", "RoverTowerState",
+    "CooperativeNavigation", "CoopNavState",
+]

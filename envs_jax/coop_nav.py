@@ -1,0 +1,97 @@
+"""Cooperative Navigation (``simple_spread`` of the authors' particle-env fork).
+
+``n_agents`` agents must cover ``n_landmarks`` landmarks while avoiding each
+other.  Agents have no accel (force ``= 5 * direction``) and no speed cap.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs_jax import core
+from envs_jax.base import ParticleEnv, check_count, check_positive
+
+DIM_C = 2
+
+
+@struct.dataclass
+class CoopNavState:
+    """State of Cooperative Navigation.
+
+    Attributes:
+      p_pos: ``[n_agents + n_landmarks, 2]`` positions, agents first.
+      p_vel: same shape; landmarks never move.
+      t: step within the episode.
+    """
+
+    p_pos: jax.Array
+    p_vel: jax.Array
+    t: jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CooperativeNavigation(ParticleEnv):
+    n_agents: int = 3
+    n_landmarks: int | None = None  # default: one per agent
+    agent_size: float = 0.15
+    name = "coop_nav"
+    default_max_steps = 25
+
+    def __post_init__(self):
+        check_count("n_agents", self.n_agents, minimum=1)
+        if self.n_landmarks is None:
+            object.__setattr__(self, "n_landmarks", self.n_agents)
+        check_count("n_landmarks", self.n_landmarks)
+        check_positive("agent_size", self.agent_size)
+        n = self.n_agents
+        table = core.make_entities(size=[self.agent_size] * n, mass=[1.0] * n, movable=[True] * n,
+                                   collide=[True] * n)
+        object.__setattr__(self, "agent_table", table)
+        others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int32).reshape(n, n - 1)
+        object.__setattr__(self, "_others", others)
+
+    def __hash__(self):
+        return hash((type(self), self.n_agents, self.n_landmarks, self.agent_size))
+
+    def __eq__(self, other):
+        return type(self) is type(other) and hash(self) == hash(other)
+
+    @property
+    def obs_dims(self) -> tuple[int, ...]:
+        n = self.n_agents
+        return (4 + 2 * self.n_landmarks + 2 * (n - 1) + DIM_C * (n - 1),) * n
+
+    def reset(self, key: jax.Array, params: core.WorldParams | None = None):
+        pos = core.uniform(key, (self.n_agents + self.n_landmarks, 2), -1.0, 1.0)
+        state = CoopNavState(p_pos=pos, p_vel=jnp.zeros_like(pos), t=jnp.zeros((), jnp.int32))
+        return self._observe(state), state
+
+    def step(self, key: jax.Array, state: CoopNavState, actions: jax.Array, params: core.WorldParams | None = None):
+        del key  # deterministic
+        params = self._params(params)
+        n = self.n_agents
+        pos, vel = core.physics_step(state.p_pos[:n], state.p_vel[:n], actions, self.agent_table, n, params)
+        state = state.replace(p_pos=state.p_pos.at[:n].set(pos), p_vel=state.p_vel.at[:n].set(vel), t=state.t + 1)
+        return self._observe(state), state, self._reward(state), jnp.zeros((n,), bool), {}
+
+    def _reward(self, state: CoopNavState) -> jax.Array:
+        n = self.n_agents
+        pa, pl = state.p_pos[:n], state.p_pos[n:]
+        d_al = jnp.sqrt(jnp.sum(jnp.square(pa[:, None] - pl[None]), -1))  # [A, L]
+        cover = -jnp.sum(jnp.min(d_al, axis=0))
+        d_aa = jnp.sqrt(jnp.sum(jnp.square(pa[:, None] - pa[None]), -1))
+        # Every agent collides with itself (distance 0), as in the reference.
+        hits = jnp.sum(d_aa < 2 * self.agent_size, axis=1).astype(pa.dtype)
+        return cover - hits
+
+    def _observe(self, state: CoopNavState) -> jax.Array:
+        n = self.n_agents
+        pa, va, pl = state.p_pos[:n], state.p_vel[:n], state.p_pos[n:]
+        rel_l = (pl[None] - pa[:, None]).reshape(n, -1)
+        rel_o = (pa[self._others] - pa[:, None]).reshape(n, -1)
+        comm = jnp.zeros((n, DIM_C * (n - 1)), pa.dtype)
+        return jnp.concatenate([va, pa, rel_l, rel_o, comm], axis=1)

@@ -1,0 +1,155 @@
+"""Rover-Tower (``multi_speaker_listener`` of the reference).
+
+Rovers (agents ``0..P-1``) move but cannot see their goal; towers (agents
+``P..2P-1``) are fixed, see their rover and its goal landmark, and speak one
+of 5 symbols.  Tower ``i`` is paired with rover ``tower_rover[i]`` and guides
+it to landmark ``tower_goal[i]``; both members of a pair share its reward.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs_jax import core
+from envs_jax.base import ParticleEnv, check_count, check_positive
+
+DIM_C = 5  # communication symbols
+
+
+@struct.dataclass
+class RoverTowerState:
+    """State of Rover-Tower.
+
+    Attributes:
+      p_pos: ``[2 * n_pairs + n_landmarks, 2]`` positions: rovers, towers,
+        landmarks.
+      p_vel: same shape; only rovers ever move.
+      t: step within the episode.
+      c: ``[2 * n_pairs, 5]`` communication state: zeros for rovers, the
+        one-hot of the symbol each tower sent this step.
+      tower_rover: ``[n_pairs]`` int, the rover paired with each tower.
+      tower_goal: ``[n_pairs]`` int, each tower's goal landmark.
+    """
+
+    p_pos: jax.Array
+    p_vel: jax.Array
+    t: jax.Array
+    c: jax.Array
+    tower_rover: jax.Array
+    tower_goal: jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RoverTower(ParticleEnv):
+    n_pairs: int = 4
+    n_landmarks: int = 6
+    agent_size: float = 0.075
+    landmark_size: float = 0.04
+    name = "rover_tower"
+    default_max_steps = 25
+
+    def __post_init__(self):
+        check_count("n_pairs", self.n_pairs)
+        check_count("n_landmarks", self.n_landmarks)
+        check_positive("agent_size", self.agent_size)
+        check_positive("landmark_size", self.landmark_size)
+        p = self.n_pairs
+        table = core.make_entities(
+            size=[self.agent_size] * p,
+            mass=[1.0] * p,
+            movable=[True] * p,
+            collide=[False] * p,
+            accel=[1.5] * p,
+            max_speed=[1.0] * p,
+        )
+        object.__setattr__(self, "rover_table", table)
+
+    def __hash__(self):
+        return hash((type(self), self.n_pairs, self.n_landmarks, self.agent_size, self.landmark_size))
+
+    def __eq__(self, other):
+        return type(self) is type(other) and hash(self) == hash(other)
+
+    @property
+    def n_agents(self) -> int:
+        return 2 * self.n_pairs
+
+    @property
+    def obs_dims(self) -> tuple[int, ...]:
+        p = self.n_pairs
+        return (p + DIM_C + 4,) * p + (p + 4,) * p
+
+    @property
+    def goal_threshold(self) -> float:
+        """Bound on the *squared* rover-goal distance for the +10 bonus."""
+        return 1.5 * (self.agent_size + self.landmark_size)
+
+    def reset(self, key: jax.Array, params: core.WorldParams | None = None):
+        k_perm, k_goal, k_pos = jax.random.split(key, 3)
+        p, n = self.n_pairs, self.n_agents
+        pos = core.uniform(k_pos, (n + self.n_landmarks, 2), -1.0, 1.0)
+        state = RoverTowerState(
+            p_pos=pos,
+            p_vel=jnp.zeros_like(pos),
+            t=jnp.zeros((), jnp.int32),
+            c=jnp.zeros((n, DIM_C), pos.dtype),
+            tower_rover=jax.random.permutation(k_perm, p).astype(jnp.int32),
+            tower_goal=jax.random.randint(k_goal, (p,), 0, self.n_landmarks, jnp.int32),
+        )
+        return self._observe(state), state
+
+    def step(self, key: jax.Array, state: RoverTowerState, actions: jax.Array, params: core.WorldParams | None = None):
+        del key  # deterministic
+        params = self._params(params)
+        p = self.n_pairs
+        dtype = state.p_pos.dtype
+        # Rovers have no contacts: action force and integration only.
+        force = core.action_force(actions[:p], self.rover_table, p, dtype)
+        pos, vel = core.integrate(state.p_pos[:p], state.p_vel[:p], force, self.rover_table, params)
+        speech = jax.nn.one_hot(actions[p:], DIM_C, dtype=dtype)
+        state = state.replace(
+            p_pos=state.p_pos.at[:p].set(pos),
+            p_vel=state.p_vel.at[:p].set(vel),
+            c=state.c.at[p:].set(speech),
+            t=state.t + 1,
+        )
+        obs = self._observe(state)
+        reward = self._reward(state)
+        return obs, state, reward, jnp.zeros((self.n_agents,), bool), {}
+
+    def _rover_tower(self, state: RoverTowerState) -> jax.Array:
+        """``[n_pairs]`` tower index of every rover (inverse pairing)."""
+        p = self.n_pairs
+        return jnp.zeros((p,), jnp.int32).at[state.tower_rover].set(jnp.arange(p, dtype=jnp.int32))
+
+    def _pair_reward(self, state: RoverTowerState) -> jax.Array:
+        p = self.n_pairs
+        rover_pos = state.p_pos[state.tower_rover]
+        goal_pos = state.p_pos[self.n_agents + state.tower_goal]
+        dist2 = jnp.sum(jnp.square(rover_pos - goal_pos), axis=-1)
+        return -dist2 + jnp.where(dist2 < self.goal_threshold, 10.0, 0.0).astype(dist2.dtype)
+
+    def _reward(self, state: RoverTowerState) -> jax.Array:
+        pair = self._pair_reward(state)
+        return jnp.concatenate([pair[self._rover_tower(state)], pair])
+
+    def _observe(self, state: RoverTowerState) -> jax.Array:
+        p = self.n_pairs
+        dtype = state.p_pos.dtype
+        rover_tower = self._rover_tower(state)
+        rover_obs = jnp.concatenate([
+            jax.nn.one_hot(rover_tower, p, dtype=dtype),
+            state.c[p + rover_tower],
+            state.p_pos[:p],
+            state.p_vel[:p],
+        ], axis=1)
+        tower_obs = jnp.concatenate([
+            jax.nn.one_hot(state.tower_rover, p, dtype=dtype),
+            state.p_pos[state.tower_rover],
+            state.p_pos[self.n_agents + state.tower_goal],
+        ], axis=1)
+        return self._pad_obs([rover_obs, tower_obs])
