@@ -1,0 +1,17 @@
+"""MAAC on Cooperative Navigation: ``python -m experiments.coop_nav``.
+
+Defaults: 3 agents and 3 landmarks, episodes of 25 steps, 12 rollouts,
+50,000 episodes.
+"""
+import sys
+
+from experiments.common import main
+
+
+def _env_options(parser):
+    parser.add_argument("--n-agents", type=int, default=3, help="agents (and landmarks)")
+    return lambda args: {"n_agents": args.n_agents}
+
+
+if __name__ == "__main__":
+    sys.exit(main("coop_nav", __doc__, env_options=_env_options))

@@ -1,0 +1,111 @@
+"""Greedy evaluation of a trained run: ``python -m experiments.evaluate RUN_DIR``.
+
+Restores the latest checkpoint's policies (not the replay buffer), plays
+``--episodes`` episodes per seed with greedy actions (``--stochastic`` samples
+instead), prints the mean episode reward (the paper's metric: per agent the
+episode return, averaged over agents) with a 95 % interval, writes
+``RUN_DIR/eval/eval.json`` and a GIF of one episode.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs_jax.render import render, write_gif
+from maac_jax.checkpoint import Checkpointer, CheckpointError
+from maac_jax.config import MAACConfig
+from maac_jax.train import make_train, seed_keys
+
+
+def load_policies(run_dir: Path, step: int | None = None):
+    """Returns ``(config, n_seeds, trainer, state_without_buffer, meta)`` of a run."""
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.exists():
+        raise CheckpointError(f"{run_dir} is not a run folder (no config.json)")
+    saved = json.loads(cfg_path.read_text())
+    config = MAACConfig.from_dict(saved["config"])
+    n_seeds = int(saved["options"]["n_seeds"])
+    trainer = make_train(config, n_seeds=n_seeds, check_memory=False)
+    like = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config.seed, n_seeds)).replace(buffer=None)
+    state, meta = Checkpointer(run_dir / "checkpoints").restore(like, step=step, with_buffer=False)
+    return config, n_seeds, trainer, state, meta
+
+
+def make_evaluate(trainer, n_episodes: int, greedy: bool):
+    env, length = trainer.env, trainer.config.episode_length
+    params = env.default_params.replace(max_steps=length)
+
+    def evaluate(policy_params, policy_stats, key):
+        k_reset, k_run = jax.random.split(key)
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_episodes), params)
+
+        def step(carry, k):
+            obs, state = carry
+            k_act, k_env = jax.random.split(k)
+            actions = trainer.act(policy_params, policy_stats, obs, k_act, greedy=greedy)
+            obs, state2, reward, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(k_env, n_episodes), state, actions, params)
+            return (obs, state2), (reward, state.env_state)
+
+        _, (rewards, states) = jax.lax.scan(step, (obs, state), jax.random.split(k_run, length))
+        return jnp.sum(rewards, axis=0), states  # [N, A] returns; states stacked over time
+
+    return jax.jit(evaluate)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--episodes", type=int, default=100, help="episodes per seed")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the greedy ones")
+    p.add_argument("--seed", type=int, default=12345, help="evaluation random seed")
+    p.add_argument("--no-gif", action="store_true")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.exit(2, "error: --episodes must be >= 1\n")
+    try:
+        config, n_seeds, trainer, state, meta = load_policies(args.run_dir, args.step)
+    except (CheckpointError, ValueError) as e:
+        p.exit(2, f"error: {e}\n")
+    evaluate = make_evaluate(trainer, args.episodes, greedy=not args.stochastic)
+    out = args.run_dir / "eval"
+    out.mkdir(exist_ok=True)
+    results = {}
+    gif_states = None
+    for s in range(n_seeds):
+        pp = jax.tree.map(lambda x: x[s], state.policy_params)
+        ps = jax.tree.map(lambda x: x[s], state.policy_stats)
+        returns, states = evaluate(pp, ps, jax.random.PRNGKey(args.seed + s))
+        per_episode = np.asarray(returns).mean(axis=1)  # mean over agents
+        mean = float(per_episode.mean())
+        half = float(1.96 * per_episode.std(ddof=1) / np.sqrt(len(per_episode))) if len(per_episode) > 1 else 0.0
+        seed = meta.get("seeds", list(range(n_seeds)))[s]
+        results[str(seed)] = dict(mean=mean, ci95=half, episodes=len(per_episode),
+                                  per_agent=np.asarray(returns).mean(axis=0).tolist())
+        print(f"seed {seed}: mean episode reward {mean:+.3f} +- {half:.3f} (95% CI, {len(per_episode)} episodes)")
+        if s == 0:
+            gif_states = states
+    all_means = [r["mean"] for r in results.values()]
+    summary = dict(checkpoint_batches=meta["batches_done"], greedy=not args.stochastic, seeds=results,
+                   mean_over_seeds=float(np.mean(all_means)))
+    (out / "eval.json").write_text(json.dumps(summary, indent=2))
+    if not args.no_gif:
+        env = trainer.env.env
+        frames = [render(env, jax.tree.map(lambda x: np.asarray(x[t, 0]), gif_states))
+                  for t in range(config.episode_length)]
+        path = write_gif(frames, out / "episode.gif")
+        print(f"gif: {path}")
+    print(f"results: {out / 'eval.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,18 @@
+"""MAAC on Rover-Tower: ``python -m experiments.rover_tower``.
+
+Defaults are the paper's setup (4 rover-tower pairs, 6 landmarks, episodes of
+25 steps, 12 rollouts, 50,000 episodes).
+"""
+import sys
+
+from experiments.common import main
+
+
+def _env_options(parser):
+    parser.add_argument("--n-pairs", type=int, default=4, help="rover-tower pairs")
+    parser.add_argument("--n-landmarks", type=int, default=6, help="landmarks")
+    return lambda args: {"n_pairs": args.n_pairs, "n_landmarks": args.n_landmarks}
+
+
+if __name__ == "__main__":
+    sys.exit(main("rover_tower", __doc__, env_options=_env_options))

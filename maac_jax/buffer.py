@@ -1,0 +1,231 @@
+"""Replay buffer in pure JAX, part of the training state.
+
+Layout.  Rollouts are synchronous with a fixed episode length ``T``, so the
+buffer is a ring over *environment steps*, each holding ``R`` rollouts.  Every
+observation is stored once: the next observation of step ``k`` is the
+observation of step ``k + 1``, except at the last step of an episode (the
+following observation belongs to the new episode), whose true next
+observation goes to a small ring of final observations, one per episode.
+With ``S`` steps of capacity the step ring has ``S + 1`` slots (the newest
+step's successor slot holds its next observation).
+
+Bytes per transition, ``A`` agents, padded observation size ``D``, float32:
+``4 A D`` (observation, once) + ``4 A`` (reward) + ``A`` (int8 action), plus
+``4 A D / T`` for final observations: 2,800 bytes for 8-agent CTC
+(``D = 86``), i.e. 2.8 GB at 1e6 transitions, against 5.5 GB for the
+reference's separate obs/next-obs arrays.
+
+Indexing uses the global step counter ``k`` passed in by the caller, which is
+the same for every seed, so under ``vmap`` over seeds the writes are plain
+dynamic slices rather than scatters.
+
+brax's ``UniformSamplingQueue`` stores whole transition pytrees (so both obs
+and next obs) and keeps no reward statistics; this layout halves the memory
+and maintains the statistics incrementally, hence a buffer of our own.
+
+Reward standardisation uses the mean and (population) standard deviation of
+all rewards in the buffer, per agent, maintained as running sums that add the
+new step and subtract the step falling out of the window; the sums are
+shifted by the first step's mean and Kahan-compensated so float32 keeps them
+accurate over millions of updates.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from maac_jax.losses import Batch
+
+
+@struct.dataclass
+class RewardStats:
+    """Running per-agent sums of ``reward - shift`` (Kahan pairs)."""
+
+    shift: jax.Array  # [A]
+    s1: jax.Array
+    s1_c: jax.Array
+    s2: jax.Array
+    s2_c: jax.Array
+
+
+@struct.dataclass
+class BufferState:
+    """Ring buffer contents.
+
+    Attributes:
+      obs: ``[S + 1, R, A, D]`` observation acted on at each step slot.
+      action: ``[S + 1, R, A]`` int8 actions.
+      reward: ``[S + 1, R, A]`` raw rewards.
+      final_obs: ``[E, R, A, D]`` true next observation of each episode's
+        last step, by episode number modulo ``E``.
+      stats: running reward sums over the valid window.
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    final_obs: jax.Array
+    stats: RewardStats
+
+
+def _kahan_add(s, c, x):
+    y = x - c
+    t = s + y
+    c = (t - s) - y
+    return t, c
+
+
+class ReplayBuffer:
+    """Static description of a buffer; the contents are a :class:`BufferState`.
+
+    Args:
+      capacity_steps: environment steps held (``S``); transitions ``S * R``.
+      n_rollouts, n_agents, obs_dim: sizes ``R``, ``A``, ``D``.
+      episode_length: ``T``.
+    """
+
+    def __init__(self, capacity_steps: int, n_rollouts: int, n_agents: int, obs_dim: int, episode_length: int):
+        if capacity_steps < 2:
+            raise ValueError(f"capacity_steps must be >= 2, got {capacity_steps}")
+        self.steps = int(capacity_steps)
+        self.slots = self.steps + 1
+        self.n_rollouts = int(n_rollouts)
+        self.n_agents = int(n_agents)
+        self.obs_dim = int(obs_dim)
+        self.episode_length = int(episode_length)
+        self.n_final = self.steps // self.episode_length + 2
+
+    @property
+    def capacity(self) -> int:
+        return self.steps * self.n_rollouts
+
+    def nbytes(self) -> int:
+        """Memory of one buffer state, in bytes."""
+        r, a, d = self.n_rollouts, self.n_agents, self.obs_dim
+        per_slot = r * a * (4 * d + 4 + 1)
+        return self.slots * per_slot + self.n_final * r * a * d * 4
+
+    def bytes_per_transition(self) -> float:
+        return self.nbytes() / self.capacity
+
+    def init(self, dtype=jnp.float32) -> BufferState:
+        m, r, a, d = self.slots, self.n_rollouts, self.n_agents, self.obs_dim
+        zeros_a = jnp.zeros((a,), jnp.float32)
+        return BufferState(
+            obs=jnp.zeros((m, r, a, d), dtype),
+            action=jnp.zeros((m, r, a), jnp.int8),
+            reward=jnp.zeros((m, r, a), jnp.float32),
+            final_obs=jnp.zeros((self.n_final, r, a, d), dtype),
+            stats=RewardStats(shift=zeros_a, s1=zeros_a, s1_c=zeros_a, s2=zeros_a, s2_c=zeros_a),
+        )
+
+    def size(self, k, start=0) -> jax.Array:
+        """Transitions held after step ``k`` (0-based) was added.
+
+        ``start`` is the first step this buffer holds (0 for a buffer filled
+        from the beginning of the run; the resume step for a run resumed
+        without its saved buffer).
+        """
+        return jnp.minimum(k + 1 - start, self.steps) * self.n_rollouts
+
+    def add(self, state: BufferState, k, obs, action, reward, next_obs, start=0) -> BufferState:
+        """Adds step ``k``: ``obs``/``next_obs [R, A, D]``, ``action``/``reward [R, A]``.
+
+        ``next_obs`` must be the true next observation (not the reset one).
+        """
+        k = jnp.asarray(k, jnp.int32)
+        slot = k % self.slots
+        nxt = (k + 1) % self.slots
+        reward = reward.astype(jnp.float32)
+        # Statistics: the step k - S leaves the window (its data sits in slot
+        # k + 1, which step k + 1 overwrites).
+        st = state.stats
+        shift = jnp.where(k == start, jnp.mean(reward, axis=0), st.shift)
+        leaving = jax.lax.dynamic_index_in_dim(state.reward, nxt, axis=0, keepdims=False)
+        has_leaving = k - self.steps >= start
+        x1 = jnp.sum(reward - shift, axis=0) - jnp.where(has_leaving, jnp.sum(leaving - shift, axis=0), 0.0)
+        x2 = jnp.sum(jnp.square(reward - shift), axis=0) - jnp.where(
+            has_leaving, jnp.sum(jnp.square(leaving - shift), axis=0), 0.0
+        )
+        s1, s1_c = _kahan_add(st.s1, st.s1_c, x1)
+        s2, s2_c = _kahan_add(st.s2, st.s2_c, x2)
+
+        def put(buf, x, i):
+            return jax.lax.dynamic_update_index_in_dim(buf, x.astype(buf.dtype), i, axis=0)
+
+        obs_buf = put(state.obs, obs, slot)
+        obs_buf = put(obs_buf, next_obs, nxt)  # overwritten by step k + 1's obs, equal unless an episode ended
+        last = (k % self.episode_length) == self.episode_length - 1
+        episode = (k // self.episode_length) % self.n_final
+        final_now = jax.lax.dynamic_index_in_dim(state.final_obs, episode, axis=0, keepdims=False)
+        final = put(state.final_obs, jnp.where(last, next_obs.astype(final_now.dtype), final_now), episode)
+        return BufferState(
+            obs=obs_buf,
+            action=put(state.action, action, slot),
+            reward=put(state.reward, reward, slot),
+            final_obs=final,
+            stats=RewardStats(shift=shift, s1=s1, s1_c=s1_c, s2=s2, s2_c=s2_c),
+        )
+
+    def reward_mean_std(self, state: BufferState, k, start=0) -> tuple[jax.Array, jax.Array]:
+        """Per-agent mean and population std of all rewards held after step ``k``."""
+        n = self.size(k, start).astype(jnp.float32)
+        st = state.stats
+        m1 = st.s1 / n
+        var = jnp.maximum(st.s2 / n - jnp.square(m1), 0.0)
+        return st.shift + m1, jnp.sqrt(var)
+
+    def sample(self, state: BufferState, key: jax.Array, k, batch_size: int, normalize: bool = True, start=0):
+        """Uniform sample with replacement of ``batch_size`` transitions.
+
+        Returns a :class:`~maac_jax.losses.Batch` with leading axis ``B``.
+        """
+        k = jnp.asarray(k, jnp.int32)
+        n_steps = jnp.minimum(k + 1 - start, self.steps)
+        k_age, k_row = jax.random.split(key)
+        age = jax.random.randint(k_age, (batch_size,), 0, n_steps)
+        row = jax.random.randint(k_row, (batch_size,), 0, self.n_rollouts)
+        step = k - age
+        slot = step % self.slots
+        obs = state.obs[slot, row]
+        nxt_slot = (step + 1) % self.slots
+        last = (step % self.episode_length) == self.episode_length - 1
+        episode = (step // self.episode_length) % self.n_final
+        next_obs = jnp.where(last[:, None, None], state.final_obs[episode, row], state.obs[nxt_slot, row])
+        reward = state.reward[slot, row]
+        if normalize:
+            mean, std = self.reward_mean_std(state, k, start)
+            reward = (reward - mean) / jnp.where(std > 0, std, 1.0)
+        return Batch(obs=obs, action=state.action[slot, row].astype(jnp.int32), reward=reward, next_obs=next_obs)
+
+
+def available_memory_bytes() -> int | None:
+    """Free memory of the default device (host RAM on CPU), or ``None`` if unknown."""
+    dev = jax.devices()[0]
+    if dev.platform != "cpu":
+        try:
+            stats = dev.memory_stats() or {}
+            limit = stats.get("bytes_limit")
+            if limit:
+                return int(limit - stats.get("bytes_in_use", 0))
+        except Exception:  # pragma: no cover - backend specific
+            return None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover
+        return None
+    return None
+
+
+def check_fits(nbytes: int, what: str = "replay buffer") -> None:
+    free = available_memory_bytes()
+    if free is not None and nbytes > 0.8 * free:
+        raise ValueError(
+            f"the {what} needs {nbytes / 2**30:.2f} GiB but only {free / 2**30:.2f} GiB is available; "
+            "lower buffer_size (or the number of seeds)"
+        )
+
