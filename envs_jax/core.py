@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-N_MOVE_ACTIONS = 5  # no-op, -x, +x, -y, +y
+N_MOVE_ACTIONS = 5  # no-op, +x, -x, +y, -y (u = (a[1] - a[2], a[3] - a[4]))
 DEFAULT_SENSITIVITY = 5.0  # used when an agent has no accel
 
 

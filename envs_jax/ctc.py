@@ -52,7 +52,9 @@ class CooperativeTreasureCollection(ParticleEnv):
     """Cooperative Treasure Collection with ``n_collectors`` + ``n_deposits`` agents.
 
     ``n_visible`` other agents and treasures are observed, nearest first; a
-    value larger than what exists shows everything there is.
+    value larger than what exists shows everything there is.  The deposits'
+    shaping (no collector holding their colour) averages the offsets to the
+    ``n_visible`` nearest collectors; the reference fixes both at 7.
     """
 
     n_collectors: int = 6
@@ -271,6 +273,7 @@ def make_ctc(n_agents: int | None = None, **kwargs) -> CooperativeTreasureCollec
     if n_agents is not None:
         if "n_collectors" in kwargs or "n_deposits" in kwargs:
             raise ValueError("give either n_agents (a preset) or n_collectors/n_deposits, not both")
+        n_agents = check_count("n_agents", n_agents)  # 8.0 == 8 would pass the preset lookup
         if n_agents not in PRESETS:
             raise ValueError(f"n_agents must be one of the CTC presets {sorted(PRESETS)}, got {n_agents!r}")
         kwargs["n_collectors"], kwargs["n_deposits"] = PRESETS[n_agents]

@@ -67,6 +67,7 @@ def render(env, state, size: int = 256, extent: float = 1.2) -> np.ndarray:
     The view spans ``[-extent, extent]^2`` with +y up, on a white background.
     """
     env = getattr(env, "env", env)  # unwrap TimeLimit
+    state = getattr(state, "env_state", state)  # and its state
     img = np.ones((size, size, 3))
     coords = (np.arange(size) + 0.5) / size * 2 * extent - extent
     xs, ys = np.meshgrid(coords, coords[::-1])
@@ -90,7 +91,12 @@ def write_gif(frames, path, fps: int = 10) -> Path:
 
 
 def unstack(states, i: int | None = None):
-    """Splits a state stacked over time (``lax.scan`` output) into a list."""
+    """Splits a state stacked over time into a list of states.
+
+    ``states`` has time as its leading axis (what ``lax.scan`` of a step
+    returns); with ``i`` given, the second axis is the rollout (``scan`` over
+    ``vmap``-ped steps) and rollout ``i`` is taken.
+    """
     import jax
 
     leaves = jax.tree.leaves(states)

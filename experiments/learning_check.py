@@ -1,0 +1,76 @@
+"""Learning check on Rover-Tower: ``python -m experiments.learning_check``.
+
+The reference schedule and defaults (12 rollouts, 25-step episodes, tau
+0.001), 2,880 episodes, 2 seeds trained in one vmapped program.  Prints the
+paper's metric (per agent the episode return averaged over rollouts, then the
+mean over agents) averaged over windows of episodes, and checks that the
+window 2,401-2,880 averages at least ``--threshold`` (10) over the seeds.
+The original implementation scored 10.6 and 12.1 on that window (about -6
+over episodes 481-960 and 6-8 over 1,921-2,400); a random policy about -11.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import numpy as np
+
+from maac_jax import default_config, make_train, seed_keys
+
+WINDOWS = ((1, 480), (481, 960), (961, 1440), (1441, 1920), (1921, 2400), (2401, 2880))
+
+
+def window_means(returns: np.ndarray, n_rollouts: int, windows=WINDOWS) -> dict:
+    """``returns [seeds, batches]`` (mean over agents) -> per-window per-seed means.
+
+    Batch ``b`` holds episodes ``b * R + 1 .. (b + 1) * R``.
+    """
+    out = {}
+    for lo, hi in windows:
+        b0, b1 = (lo - 1) // n_rollouts, hi // n_rollouts
+        if b1 <= returns.shape[1]:
+            out[f"{lo}-{hi}"] = returns[:, b0:b1].mean(axis=1).tolist()
+    return out
+
+
+def run(n_episodes: int = 2880, n_seeds: int = 2, seed: int = 0, **overrides):
+    config = default_config("rover_tower", n_episodes=n_episodes, seed=seed, **overrides)
+    trainer = make_train(config, n_seeds=n_seeds)
+    t0 = time.time()
+    state, metrics = jax.jit(jax.vmap(trainer.train))(seed_keys(seed, n_seeds))
+    returns = np.asarray(metrics["episode_return"]).mean(axis=-1)  # [seeds, batches]
+    return returns, time.time() - t0, config
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.learning_check", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=2880)
+    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threshold", type=float, default=10.0)
+    p.add_argument("--json", help="also write the window means to this file")
+    args = p.parse_args(argv)
+    returns, seconds, config = run(args.episodes, args.seeds, args.seed)
+    windows = window_means(returns, config.n_rollouts)
+    print(f"Rover-Tower, {args.seeds} seeds x {args.episodes} episodes in {seconds:.0f} s")
+    print(f"{'episodes':>12} " + " ".join(f"{'seed ' + str(args.seed + i):>9}" for i in range(args.seeds)) + "     mean")
+    for name, vals in windows.items():
+        print(f"{name:>12} " + " ".join(f"{v:9.2f}" for v in vals) + f" {np.mean(vals):8.2f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(dict(windows=windows, seconds=seconds, returns=returns.tolist()), f)
+    last = windows.get("2401-2880")
+    if last is None:
+        print("(the run is shorter than the 2401-2880 window: no verdict)")
+        return 0
+    ok = float(np.mean(last)) >= args.threshold
+    print(f"window 2401-2880 mean over seeds: {np.mean(last):.2f} -> {'PASS' if ok else 'FAIL'} (>= {args.threshold})")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""Shared fixtures and helpers of the environment tests.
+
+Compiling dominates the run time of these tests, so:
+
+- every jitted function is built once per session and per environment
+  configuration (:class:`JitCache`) and shared by all test modules;
+- ``params`` (:class:`envs_jax.WorldParams`) is passed to jitted functions
+  as an argument, never closed over, so different ``max_steps`` reuse one
+  compilation;
+- hand-built tests at the default sizes call the *unjitted* functions: their
+  per-operation compilations are paid once per session anyway by the
+  required plain-Python-loop comparison, and reused afterwards;
+- results are turned into numpy before indexing (indexing a jax array
+  eagerly compiles a slicing operation for every distinct index).
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs_jax
+from envs_jax import TimeLimit
+
+
+def _rollout(tl, params, reset_key, step_keys, actions):
+    """One TimeLimit episode stream under ``lax.scan``: ``(obs0, per-step outputs)``."""
+    obs0, state = tl.reset(reset_key, params)
+
+    def body(s, x):
+        k, a = x
+        obs, s, r, d, info = tl.step(k, s, a, params)
+        return s, (obs, r, d, info["next_obs"], info["truncated"], info["episode_return"], s)
+
+    _, out = jax.lax.scan(body, state, (step_keys, actions))
+    return obs0, out
+
+
+def _all_entry_points(env, tl, params, k_reset, k_step, actions):
+    """reset, step, TimeLimit reset and TimeLimit step in one program."""
+    obs, state = env.reset(k_reset, params)
+    stepped = env.step(k_step, state, actions, params)
+    tobs, tstate = tl.reset(k_reset, params)
+    tstepped = tl.step(k_step, tstate, actions, params)
+    return (obs, state), stepped, (tobs, tstate), tstepped
+
+
+class Compiled:
+    """One environment configuration and its jitted entry points (compiled lazily on first call)."""
+
+    def __init__(self, env):
+        self.env = env
+        self.tl = TimeLimit(env)
+        self.reset = jax.jit(env.reset)
+        self.step = jax.jit(env.step)
+        self.tl_reset = jax.jit(self.tl.reset)
+        self.tl_step = jax.jit(self.tl.step)
+        # rollout(params, reset_keys [B], step_keys [B, T], actions [B, T, A])
+        self.rollout = jax.jit(jax.vmap(functools.partial(_rollout, self.tl), in_axes=(None, 0, 0, 0)))
+        self.all_entry_points = jax.jit(functools.partial(_all_entry_points, env, self.tl))
+
+
+class JitCache:
+    def __init__(self):
+        self._cache: dict = {}
+
+    def __call__(self, name: str, **sizes) -> Compiled:
+        # Scenarios compare equal by their sizes, so make("ctc", n_agents=8)
+        # shares the compiled functions of make("ctc").
+        env = envs_jax.make(name, **sizes)
+        if env not in self._cache:
+            self._cache[env] = Compiled(env)
+        return self._cache[env]
+
+
+@pytest.fixture(scope="session")
+def jitted() -> JitCache:
+    """``jitted("ctc", **sizes)`` -> :class:`Compiled`, cached for the whole session."""
+    return JitCache()
+
+
+def f32(x) -> jax.Array:
+    """A float32 device array (hand-built states must match reset's dtypes)."""
+    return jnp.asarray(np.asarray(x, dtype=np.float32))
+
+
+def i32(x) -> jax.Array:
+    return jnp.asarray(np.asarray(x, dtype=np.int32))
+
+
+def to_numpy(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+N_ROLLOUTS, N_STEPS = 12, 10
+
+
+def rollout_inputs(n_agents: int, seed: int):
+    """``(reset_keys [12], step_keys [12, 10], actions [12, 10, A])`` as numpy."""
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(seed), 3)
+    reset_keys = jax.random.split(k1, N_ROLLOUTS)
+    step_keys = jax.random.split(k2, N_ROLLOUTS * N_STEPS).reshape(N_ROLLOUTS, N_STEPS, -1)
+    actions = jax.random.randint(k3, (N_ROLLOUTS, N_STEPS, n_agents), 0, 5, jnp.int32)
+    return to_numpy((reset_keys, step_keys, actions))
