@@ -1,0 +1,232 @@
+"""Environment throughput: env-steps per second of the pure-JAX particle envs.
+
+One *env-step* is one ``step`` of one environment instance.  For every env
+and batch size the benchmark jit-compiles
+
+    vmap(reset) once, then  lax.scan(step, length=episode_length)
+
+where each scan iteration draws random actions inside the jit, steps the
+``TimeLimit``-wrapped env (auto-reset included) and adds the sum of the
+observations, the ``next_obs`` and the rewards into the carry, so XLA cannot
+drop any of the observation/reward computation.  A call covers one full
+episode; the state is carried from call to call (so each timed call really
+crosses an episode boundary and exercises the auto-reset).  Compile time is
+measured separately (lower + compile) and excluded from the rates.
+
+With the optional ``bench`` extra (``jaxmarl``) installed, JaxMARL's
+``MPE_simple_spread_v3`` runs the same way in the same process and the
+ratio ours(coop_nav)/JaxMARL is printed.
+
+    python -m benchmarks.env_throughput                  # full table
+    python -m benchmarks.env_throughput --quick          # small & fast
+    python -m benchmarks.env_throughput --envs ctc --batch-sizes 8192 --reps 5
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+import envs_jax
+
+DEFAULT_ENVS = ("ctc", "rover_tower", "coop_nav")
+DEFAULT_BATCH_SIZES = (12, 1024, 8192)
+JAXMARL_ENV = "MPE_simple_spread_v3"
+JAXMARL_LABEL = "jaxmarl:simple_spread_v3"
+
+
+@dataclass
+class Result:
+    env: str
+    batch: int
+    episode_len: int
+    compile_s: float
+    times: list  # seconds per timed call (one episode of `batch` envs)
+
+    @property
+    def steps(self) -> int:
+        return self.batch * self.episode_len
+
+    @property
+    def best(self) -> float:
+        return self.steps / min(self.times)
+
+    @property
+    def median(self) -> float:
+        return self.steps / statistics.median(self.times)
+
+
+def _time_rollout(run, carry, reps: int, warmup: int):
+    """Compiles ``run`` (jit), then times ``reps`` calls; returns (compile_s, times)."""
+    jitted = jax.jit(run, donate_argnums=0)
+    t0 = time.perf_counter()
+    compiled = jitted.lower(carry).compile()
+    compile_s = time.perf_counter() - t0
+    for _ in range(warmup):
+        carry = compiled(carry)
+        jax.block_until_ready(carry)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        carry = compiled(carry)
+        jax.block_until_ready(carry)
+        times.append(time.perf_counter() - t0)
+    return compile_s, times, carry
+
+
+# --------------------------------------------------------------------- ours
+def ours_rollout(name: str, batch: int, seed: int = 0):
+    """(run, carry, episode_len) for one of our envs, TimeLimit-wrapped."""
+    env = envs_jax.TimeLimit(envs_jax.make(name))
+    params = env.default_params
+    n_steps = int(params.max_steps)
+    n_agents = env.n_agents
+
+    key = jax.random.PRNGKey(seed)
+    key, k_reset = jax.random.split(key)
+    obs, state = jax.jit(jax.vmap(lambda k: env.reset(k, params)))(jax.random.split(k_reset, batch))
+    acc = jnp.zeros((), obs.dtype)
+
+    step = jax.vmap(lambda k, s, a: env.step(k, s, a, params))
+
+    def run(carry):
+        def body(c, _):
+            key, state, acc = c
+            key, k_act, k_step = jax.random.split(key, 3)
+            actions = jax.random.randint(k_act, (batch, n_agents), 0, 5, dtype=jnp.int32)
+            obs, state, reward, done, info = step(jax.random.split(k_step, batch), state, actions)
+            acc = acc + jnp.sum(obs) + jnp.sum(info["next_obs"]) + jnp.sum(reward)
+            return (key, state, acc), None
+
+        carry, _ = jax.lax.scan(body, carry, None, length=n_steps)
+        return carry
+
+    return run, (key, state, acc), n_steps
+
+
+# ------------------------------------------------------------------ jaxmarl
+def jaxmarl_rollout(batch: int, seed: int = 0):
+    """(run, carry, episode_len) for JaxMARL's MPE simple_spread, same protocol."""
+    import jaxmarl
+
+    env = jaxmarl.make(JAXMARL_ENV)
+    agents = list(env.agents)
+    n_agents = len(agents)
+    n_actions = [env.action_space(a).n for a in agents]
+    assert len(set(n_actions)) == 1, n_actions
+    n_act = n_actions[0]
+    n_steps = int(env.max_steps)
+
+    key = jax.random.PRNGKey(seed)
+    key, k_reset = jax.random.split(key)
+    obs, state = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, batch))
+    acc = jnp.zeros((), obs[agents[0]].dtype)
+    step = jax.vmap(env.step)
+
+    def run(carry):
+        def body(c, _):
+            key, state, acc = c
+            key, k_act, k_step = jax.random.split(key, 3)
+            a = jax.random.randint(k_act, (batch, n_agents), 0, n_act, dtype=jnp.int32)
+            actions = {ag: a[:, i] for i, ag in enumerate(agents)}
+            obs, state, reward, done, info = step(jax.random.split(k_step, batch), state, actions)
+            acc = acc + sum(jnp.sum(obs[ag]) for ag in agents) + sum(jnp.sum(reward[ag]) for ag in agents)
+            return (key, state, acc), None
+
+        carry, _ = jax.lax.scan(body, carry, None, length=n_steps)
+        return carry
+
+    return run, (key, state, acc), n_steps
+
+
+def bench(label: str, make, batch: int, reps: int, warmup: int) -> Result:
+    run, carry, n_steps = make(batch)
+    compile_s, times, carry = _time_rollout(run, carry, reps, warmup)
+    acc = float(carry[-1])
+    if not jnp.isfinite(acc):
+        raise RuntimeError(f"{label} batch {batch}: non-finite accumulator {acc}")
+    return Result(label, batch, n_steps, compile_s, times)
+
+
+def _fmt_rate(x: float) -> str:
+    return f"{x / 1e6:9.3f}"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--envs", default=",".join(DEFAULT_ENVS),
+                   help=f"comma-separated env names (default: {','.join(DEFAULT_ENVS)})")
+    p.add_argument("--batch-sizes", default=",".join(map(str, DEFAULT_BATCH_SIZES)),
+                   help="comma-separated batch sizes (default: 12,1024,8192)")
+    p.add_argument("--reps", type=int, default=5, help="timed calls (episodes) per cell (default 5)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed calls after compiling (default 1)")
+    p.add_argument("--quick", action="store_true",
+                   help="quick smoke run: batch sizes 12,1024, 2 reps")
+    p.add_argument("--no-jaxmarl", action="store_true", help="skip the JaxMARL comparison")
+    args = p.parse_args(argv)
+
+    envs = [e.strip() for e in args.envs.split(",") if e.strip()]
+    for e in envs:
+        if e not in envs_jax.ENV_NAMES:
+            p.error(f"unknown env {e!r}; valid: {', '.join(envs_jax.ENV_NAMES)}")
+    batch_sizes = [int(b) for b in args.batch_sizes.split(",") if b.strip()]
+    reps = args.reps
+    if args.quick:
+        if "--batch-sizes" not in " ".join(sys.argv if argv is None else argv):
+            batch_sizes = [12, 1024]
+        reps = min(reps, 2)
+    if reps < 1 or any(b < 1 for b in batch_sizes):
+        p.error("--reps and batch sizes must be >= 1")
+
+    print(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}")
+    print(f"batch sizes {batch_sizes}, {reps} timed episode(s) per cell after {args.warmup} warm-up; "
+          f"rates in M env-steps/s (best = fastest call, median = median call)")
+
+    results: list[Result] = []
+
+    def report(r: Result):
+        results.append(r)
+        print(f"  {r.env:<26s} batch {r.batch:>6d}  T={r.episode_len:<4d} "
+              f"best {_fmt_rate(r.best)}  median {_fmt_rate(r.median)}  compile {r.compile_s:6.2f} s",
+              flush=True)
+
+    for name in envs:
+        for b in batch_sizes:
+            report(bench(name, lambda bb, n=name: ours_rollout(n, bb), b, reps, args.warmup))
+
+    have_jaxmarl = False
+    if not args.no_jaxmarl:
+        try:
+            import jaxmarl  # noqa: F401
+            have_jaxmarl = True
+        except Exception as e:  # ImportError or a broken install
+            print(f"jaxmarl not importable ({type(e).__name__}: {e}); skipping the JaxMARL comparison "
+                  f"(install the 'bench' extra to enable it)")
+    if have_jaxmarl:
+        for b in batch_sizes:
+            report(bench(JAXMARL_LABEL, jaxmarl_rollout, b, reps, args.warmup))
+
+    # ---- summary table
+    print()
+    print(f"{'env':<26s} {'batch':>6s} {'T':>4s} {'best M/s':>10s} {'median M/s':>11s} {'compile s':>10s}")
+    for r in results:
+        print(f"{r.env:<26s} {r.batch:>6d} {r.episode_len:>4d} {r.best / 1e6:>10.3f} "
+              f"{r.median / 1e6:>11.3f} {r.compile_s:>10.2f}")
+    if have_jaxmarl and "coop_nav" in envs:
+        print()
+        print("ratio ours(coop_nav) / JaxMARL(simple_spread_v3), same process, same protocol:")
+        by = {(r.env, r.batch): r for r in results}
+        for b in batch_sizes:
+            o, j = by[("coop_nav", b)], by[(JAXMARL_LABEL, b)]
+            print(f"  batch {b:>6d}: best {o.best / j.best:6.2f}x   median {o.median / j.median:6.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
