@@ -245,6 +245,18 @@ def uniform(key: jax.Array, shape, low: float, high: float, dtype=None) -> jax.A
     return jax.random.uniform(key, shape, dtype=dtype, minval=low, maxval=high)
 
 
+def off_diagonal(x: jax.Array) -> jax.Array:
+    """``[n, n, ...] -> [n, n - 1, ...]``: row ``i`` without its entry ``i``, order kept.
+
+    Pure slicing and reshapes (no gather), which vectorises better than
+    indexing with a table of "other" indices.
+    """
+    n = x.shape[0]
+    rest = x.shape[2:]
+    flat = x.reshape((n * n,) + rest)[1:]
+    return flat.reshape((n - 1, n + 1) + rest)[:, :n].reshape((n, n - 1) + rest)
+
+
 def rank_by_distance(dist: jax.Array) -> jax.Array:
     """Nearest-first order along the last axis, ties broken by index.
 

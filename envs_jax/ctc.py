@@ -82,8 +82,6 @@ class CooperativeTreasureCollection(ParticleEnv):
             max_speed=[1.0] * (c + d),
         )
         object.__setattr__(self, "agent_table", table)
-        others = np.array([[j for j in range(c + d) if j != i] for i in range(c + d)], dtype=np.int32)
-        object.__setattr__(self, "_others", others)
 
     def __hash__(self):
         return hash((type(self), self.n_collectors, self.n_deposits, self.n_visible,
@@ -175,11 +173,12 @@ class CooperativeTreasureCollection(ParticleEnv):
             jnp.concatenate([jnp.zeros((c, nc), dtype), held], axis=1),
             jnp.concatenate([jnp.eye(nc, dtype=dtype)[np.arange(d) % nc], jnp.zeros((d, nc), dtype)], axis=1),
         ], axis=0)
-        others = self._others
-        rows = np.arange(a)[:, None]
-        rel_o = geo["rel_agents"][rows, others]  # [A, A-1, 2]
-        feats_o = jnp.concatenate([rel_o, va[others], encoding[others]], axis=-1)
-        order = core.rank_by_distance(geo["dist_agents"][rows, others])[:, : self.n_visible_agents]
+        # Features of every other agent j as seen by i, [A, A-1, F] (j != i, index order).
+        per_j = jnp.concatenate([va, encoding], axis=-1)
+        per_pair = jnp.concatenate(
+            [geo["rel_agents"], jnp.broadcast_to(per_j[None], (a,) + per_j.shape)], axis=-1)
+        feats_o = core.off_diagonal(per_pair)
+        order = core.rank_by_distance(core.off_diagonal(geo["dist_agents"]))[:, : self.n_visible_agents]
         seen_o = jnp.sum(order[..., None] * feats_o[:, None, :, :], axis=2).reshape(a, -1)
 
         colour = jax.nn.one_hot(state.treasure_colour, nc, dtype=dtype)

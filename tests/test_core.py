@@ -268,3 +268,13 @@ def test_core_functions_jit_and_vmap():
         pos_i, vel_i = core.physics_step(p[i], v[i], a[i], table, 2, P)
         np.testing.assert_allclose(pos[i], pos_i, atol=1e-6)
         np.testing.assert_allclose(vel[i], vel_i, atol=1e-6)
+
+
+def test_off_diagonal_drops_each_rows_own_entry_in_order():
+    from envs_jax.core import off_diagonal
+
+    x = jnp.arange(4 * 4 * 2).reshape(4, 4, 2)
+    got = off_diagonal(x)
+    chex.assert_shape(got, (4, 3, 2))
+    want = np.stack([np.delete(np.asarray(x)[i], i, axis=0) for i in range(4)])
+    np.testing.assert_array_equal(got, want)
