@@ -237,8 +237,7 @@ class CooperativeTreasureCollection(ParticleEnv):
         """Pick-ups, respawns and drops, in the reference's order."""
         c, a = self.n_collectors, self.n_agents
         k_pos, k_colour = jax.random.split(key)
-        _, hit_ct = self._collisions(geo)
-        hit_aa, _ = self._collisions(geo)
+        hit_aa, hit_ct = self._collisions(geo)
         dtype = state.p_pos.dtype
         holding = state.holding[:c]
         alive = state.treasure_alive
