@@ -6,9 +6,16 @@ and batch size the benchmark jit-compiles
     vmap(reset) once, then  lax.scan(step, length=episode_length)
 
 where each scan iteration draws random actions inside the jit, steps the
-``TimeLimit``-wrapped env (auto-reset included) and adds the sum of the
-observations, the ``next_obs`` and the rewards into the carry, so XLA cannot
-drop any of the observation/reward computation.  A call covers one full
+``TimeLimit``-wrapped env (auto-reset included) and consumes the result so
+that XLA cannot drop any of it, in one of two ways (``--consume``):
+
+- ``sum`` (default): the sums of the observations, the ``next_obs`` and the
+  rewards are added into the carry every step;
+- ``carry``: the observation and ``next_obs`` are kept in the scan carry (as
+  a rollout keeps them for the policy and the buffer) and summed once per
+  call; rewards are summed every step.  This forces every step's
+  observations to be materialised in the batch-major ``[B, A, D]`` layout,
+  which the ``sum`` protocol lets XLA fuse away.  A call covers one full
 episode; the state is carried from call to call (so each timed call really
 crosses an episode boundary and exercises the auto-reset).  Compile time is
 measured separately (lower + compile) and excluded from the rates.
@@ -80,7 +87,7 @@ def _time_rollout(run, carry, reps: int, warmup: int):
 
 
 # --------------------------------------------------------------------- ours
-def ours_rollout(name: str, batch: int, seed: int = 0):
+def ours_rollout(name: str, batch: int, seed: int = 0, consume: str = "sum"):
     """(run, carry, episode_len) for one of our envs, TimeLimit-wrapped."""
     env = envs_jax.TimeLimit(envs_jax.make(name))
     params = env.default_params
@@ -96,21 +103,24 @@ def ours_rollout(name: str, batch: int, seed: int = 0):
 
     def run(carry):
         def body(c, _):
-            key, state, acc = c
+            key, state, obs, next_obs, acc = c
             key, k_act, k_step = jax.random.split(key, 3)
             actions = jax.random.randint(k_act, (batch, n_agents), 0, 5, dtype=jnp.int32)
             obs, state, reward, done, info = step(jax.random.split(k_step, batch), state, actions)
-            acc = acc + jnp.sum(obs) + jnp.sum(info["next_obs"]) + jnp.sum(reward)
-            return (key, state, acc), None
+            acc = acc + jnp.sum(reward)
+            if consume == "sum":
+                return (key, state, c[2], c[3], acc + jnp.sum(obs) + jnp.sum(info["next_obs"])), None
+            return (key, state, obs, info["next_obs"], acc), None
 
         carry, _ = jax.lax.scan(body, carry, None, length=n_steps)
-        return carry
+        key, state, obs, next_obs, acc = carry
+        return key, state, obs, next_obs, acc + jnp.sum(obs) + jnp.sum(next_obs)
 
-    return run, (key, state, acc), n_steps
+    return run, (key, state, obs, jnp.copy(obs), acc), n_steps
 
 
 # ------------------------------------------------------------------ jaxmarl
-def jaxmarl_rollout(batch: int, seed: int = 0):
+def jaxmarl_rollout(batch: int, seed: int = 0, consume: str = "sum"):
     """(run, carry, episode_len) for JaxMARL's MPE simple_spread, same protocol."""
     import jaxmarl
 
@@ -129,19 +139,23 @@ def jaxmarl_rollout(batch: int, seed: int = 0):
     step = jax.vmap(env.step)
 
     def run(carry):
+        # JaxMARL auto-resets inside step and returns one observation per agent.
         def body(c, _):
-            key, state, acc = c
+            key, state, obs, acc = c
             key, k_act, k_step = jax.random.split(key, 3)
             a = jax.random.randint(k_act, (batch, n_agents), 0, n_act, dtype=jnp.int32)
             actions = {ag: a[:, i] for i, ag in enumerate(agents)}
             obs, state, reward, done, info = step(jax.random.split(k_step, batch), state, actions)
-            acc = acc + sum(jnp.sum(obs[ag]) for ag in agents) + sum(jnp.sum(reward[ag]) for ag in agents)
-            return (key, state, acc), None
+            acc = acc + sum(jnp.sum(reward[ag]) for ag in agents)
+            if consume == "sum":
+                return (key, state, c[2], acc + sum(jnp.sum(obs[ag]) for ag in agents)), None
+            return (key, state, obs, acc), None
 
         carry, _ = jax.lax.scan(body, carry, None, length=n_steps)
-        return carry
+        key, state, obs, acc = carry
+        return key, state, obs, acc + sum(jnp.sum(obs[ag]) for ag in agents)
 
-    return run, (key, state, acc), n_steps
+    return run, (key, state, obs, acc), n_steps
 
 
 def bench(label: str, make, batch: int, reps: int, warmup: int) -> Result:
@@ -169,6 +183,8 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true",
                    help="quick smoke run: batch sizes 12,1024, 2 reps")
     p.add_argument("--no-jaxmarl", action="store_true", help="skip the JaxMARL comparison")
+    p.add_argument("--consume", choices=("sum", "carry"), default="sum",
+                   help="how each step's observations are consumed (see the module docstring)")
     args = p.parse_args(argv)
 
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
@@ -185,7 +201,7 @@ def main(argv=None) -> int:
         p.error("--reps and batch sizes must be >= 1")
 
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}")
-    print(f"batch sizes {batch_sizes}, {reps} timed episode(s) per cell after {args.warmup} warm-up; "
+    print(f"consume={args.consume}; batch sizes {batch_sizes}, {reps} timed episode(s) per cell after {args.warmup} warm-up; "
           f"rates in M env-steps/s (best = fastest call, median = median call)")
 
     results: list[Result] = []
@@ -198,7 +214,7 @@ def main(argv=None) -> int:
 
     for name in envs:
         for b in batch_sizes:
-            report(bench(name, lambda bb, n=name: ours_rollout(n, bb), b, reps, args.warmup))
+            report(bench(name, lambda bb, n=name: ours_rollout(n, bb, consume=args.consume), b, reps, args.warmup))
 
     have_jaxmarl = False
     if not args.no_jaxmarl:
@@ -210,7 +226,7 @@ def main(argv=None) -> int:
                   f"(install the 'bench' extra to enable it)")
     if have_jaxmarl:
         for b in batch_sizes:
-            report(bench(JAXMARL_LABEL, jaxmarl_rollout, b, reps, args.warmup))
+            report(bench(JAXMARL_LABEL, lambda bb: jaxmarl_rollout(bb, consume=args.consume), b, reps, args.warmup))
 
     # ---- summary table
     print()

@@ -12,6 +12,16 @@ over ``flax.struct`` states.  ``params`` holds the dynamic constants
 ``obs_dims``.  ``actions`` are integers ``[n_agents]`` in ``0..4``.
 
 The plain ``step`` never resets; :class:`TimeLimit` does.
+
+Vectorisation: a scenario writes its dynamics once, as ``_reset_impl(key,
+params, nb)`` / ``_step_impl(key, state, actions, params, nb)`` over arrays
+whose leading axes are the documented ones and which carry ``nb`` trailing
+batch axes (see :mod:`envs_jax.core`).  :func:`vectorised` turns such an
+implementation into the public single-environment function (``nb = 0``)
+with a ``vmap`` rule: ``jax.vmap(env.step)`` moves the rollout axis to the
+back, runs the implementation once with ``nb = 1`` and moves it to the front
+again.  The numbers are those of a loop over single environments (tests
+check it); only the memory layout, hence the speed on CPU, changes.
 """
 from __future__ import annotations
 
@@ -24,6 +34,89 @@ import numpy as np
 from flax import struct
 
 from envs_jax.core import WorldParams
+
+
+def per_env(fn, nb: int):
+    """``fn`` of one key, applied to keys with ``nb`` (0 or 1) trailing batch axes.
+
+    Random draws are made per environment from its own key, exactly as a
+    single environment makes them, and returned with the batch axis trailing.
+    """
+    if nb == 0:
+        return fn
+    if nb != 1:
+        raise ValueError(f"per_env supports 0 or 1 trailing batch axes, got {nb}")
+    return jax.vmap(fn, in_axes=-1, out_axes=-1)
+
+
+def _as_arrays(tree):
+    return jax.tree.map(jnp.asarray, tree)
+
+
+def to_front(tree):
+    """Moves the trailing batch axis of every leaf to the front.
+
+    Done as a 2-D transpose of the leaf viewed as ``[rest, B]``, which XLA's
+    CPU backend runs about 1.6x faster than the equivalent N-D ``moveaxis``.
+    XLA may fuse the transpose into the fusion that computes the leaf (or
+    into its consumer); see ``ParticleEnv.materialise_outputs``.
+    """
+    def move(x):
+        if x.ndim <= 1:
+            return x
+        b = x.shape[-1]
+        return x.reshape(-1, b).T.reshape((b,) + x.shape[:-1])
+
+    return jax.tree.map(move, tree)
+
+
+def to_back(tree, batched, axis_size: int, broadcast_scalars: bool = False):
+    """Inverse of :func:`to_front` for the arguments of a ``vmap`` rule.
+
+    Unbatched leaves are broadcast first, except scalars (they broadcast
+    against any trailing batch by themselves) unless ``broadcast_scalars``.
+    """
+    def move(x, is_batched):
+        if not is_batched:
+            if x.ndim == 0 and not broadcast_scalars:
+                return x
+            x = jnp.broadcast_to(x, (axis_size,) + x.shape)
+        if x.ndim <= 1:
+            return x
+        b = x.shape[0]
+        return x.reshape(b, -1).T.reshape(x.shape[1:] + (b,))
+
+    return jax.tree.map(move, tree, batched)
+
+
+def vectorised(impl, batched_impl=None):
+    """``impl(key, *args, nb)`` as a function of one environment with a batch-last ``vmap`` rule.
+
+    Under ``jax.vmap`` the rule broadcasts unbatched array arguments, moves
+    the mapped axis of every argument to the end and calls
+    ``batched_impl(key, *args)`` on them; by default that is ``impl(...,
+    nb=1)`` followed by :func:`to_front` of every output.  Every output of
+    ``impl`` must therefore carry the batch axes of its inputs.
+    """
+    if batched_impl is None:
+        def batched_impl(key, *args):
+            return to_front(impl(key, *args, nb=1))
+
+    @jax.custom_batching.custom_vmap
+    def fn(key, *args):
+        return impl(key, *args, nb=0)
+
+    @fn.def_vmap
+    def rule(axis_size, in_batched, key, *args):
+        key = to_back(key, in_batched[0], axis_size, broadcast_scalars=True)
+        args = to_back(list(args), list(in_batched[1:]), axis_size)
+        out = batched_impl(key, *args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    def call(key, *args):
+        return fn(key, *_as_arrays(args))
+
+    return call
 
 
 def check_count(name: str, value: Any, minimum: int = 1) -> int:
@@ -48,6 +141,12 @@ class ParticleEnv:
 
     name: str = ""
     default_max_steps: int = 25
+    # Performance knob of the batched (vmap) path, no effect on values: when
+    # True the batch-last outputs are materialised before they are moved to
+    # the batch-major layout.  That pays for expensive observations (CTC),
+    # whose computation XLA would otherwise fuse into, and redo inside, a
+    # transposed-order consumer; cheap ones (CN, RT) are faster fused.
+    materialise_outputs: bool = False
 
     @property
     def default_params(self) -> WorldParams:
@@ -65,10 +164,18 @@ class ParticleEnv:
     def _params(self, params: WorldParams | None) -> WorldParams:
         return self.default_params if params is None else params
 
+    def reset(self, key: jax.Array, params: WorldParams | None = None):
+        """``(obs [A, max_obs_dim], state)`` of a fresh episode."""
+        return vectorised(self._reset_impl)(key, self._params(params))
+
+    def step(self, key: jax.Array, state, actions: jax.Array, params: WorldParams | None = None):
+        """``(obs, state, reward [A], done [A], info)`` after one step (never resets)."""
+        return vectorised(self._step_impl)(key, state, actions, self._params(params))
+
     def _pad_obs(self, rows: list[jax.Array]) -> jax.Array:
-        """Stacks per-group observation blocks ``[n, d]`` into ``[A, max_d]``."""
+        """Stacks per-group observation blocks ``[n, d, *b]`` into ``[A, max_d, *b]``."""
         width = self.max_obs_dim
-        padded = [jnp.pad(r, ((0, 0), (0, width - r.shape[-1]))) for r in rows]
+        padded = [jnp.pad(r, ((0, 0), (0, width - r.shape[1])) + ((0, 0),) * (r.ndim - 2)) for r in rows]
         return jnp.concatenate(padded, axis=0)
 
 
@@ -99,18 +206,59 @@ class TimeLimit:
         return obs, TimeLimitState(env_state=state, episode_return=jnp.zeros(self.env.n_agents, obs.dtype))
 
     def step(self, key: jax.Array, state: "TimeLimitState", actions: jax.Array, params: WorldParams | None = None):
-        params = self.env._params(params)
+        return vectorised(self._step_impl, self._step_batched)(key, state, actions, self.env._params(params))
+
+    def _step_impl(self, key, state, actions, params, nb):
+        """One environment (``nb = 0``); see :meth:`_step_batched` for the vmap rule."""
         key_step, key_reset = jax.random.split(key)
-        next_obs, env_state, reward, done, info = self.env.step(key_step, state.env_state, actions, params)
+        next_obs, env_state, reward, done, info = self.env._step_impl(
+            key_step, state.env_state, actions, params, nb=nb)
         episode_return = state.episode_return + reward
         truncated = env_state.t >= params.max_steps
-        reset_obs, reset_state = self.env.reset(key_reset, params)
-        obs = jnp.where(truncated, reset_obs, next_obs)
-        env_state = jax.tree.map(lambda r, s: jnp.where(truncated, r, s), reset_state, env_state)
+
+        def restart(_):
+            reset_obs, reset_state = self.env._reset_impl(key_reset, params, nb=nb)
+            return reset_obs, reset_state
+
+        obs, env_state = jax.lax.cond(truncated, restart, lambda _: (next_obs, env_state), None)
+        return self._finish(obs, env_state, reward, done, info, next_obs, truncated, episode_return, truncated)
+
+    def _step_batched(self, key, state, actions, params):
+        """The vmap rule: one batch-last step, the reset only when some episode ended.
+
+        ``next_obs`` is moved to the batch-major layout once; the observation
+        returned equals it except where an episode was restarted.  With
+        synchronised rollouts the reset runs once per episode, not every step.
+        """
+        keys = per_env(jax.random.split, 1)(key)
+        key_step, key_reset = keys[0], keys[1]
+        next_obs, env_state, reward, done, info = self.env._step_impl(
+            key_step, state.env_state, actions, params, nb=1)
+        episode_return = state.episode_return + reward
+        truncated = env_state.t >= params.max_steps  # [B]
+        out = (next_obs, env_state, reward, done, info, episode_return)
+        if getattr(self.env, "materialise_outputs", False):
+            out = jax.lax.optimization_barrier(out)
+        next_obs, env_state, reward, done, info, episode_return = to_front(out)
+
+        def restart(_):
+            reset_obs, reset_state = to_front(self.env._reset_impl(key_reset, params, nb=1))
+
+            def pick(r, s):
+                return jnp.where(truncated.reshape(truncated.shape + (1,) * (s.ndim - 1)), r, s)
+
+            return pick(reset_obs, next_obs), jax.tree.map(pick, reset_state, env_state)
+
+        obs, env_state = jax.lax.cond(jnp.any(truncated), restart, lambda _: (next_obs, env_state), None)
+        return self._finish(obs, env_state, reward, done, info, next_obs, truncated, episode_return,
+                            reset_mask=truncated[:, None])
+
+    @staticmethod
+    def _finish(obs, env_state, reward, done, info, next_obs, truncated, episode_return, reset_mask):
         info = dict(info)
         info.update(next_obs=next_obs, truncated=truncated, episode_return=episode_return)
         new_state = TimeLimitState(
-            env_state=env_state, episode_return=jnp.where(truncated, 0.0, episode_return)
+            env_state=env_state, episode_return=jnp.where(reset_mask, 0.0, episode_return).astype(reward.dtype)
         )
         return obs, new_state, reward, done, info
 

@@ -13,7 +13,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax import core
-from envs_jax.base import ParticleEnv, check_count, check_positive
+from envs_jax.base import ParticleEnv, check_count, check_positive, per_env
 
 DIM_C = 2
 
@@ -51,8 +51,6 @@ class CooperativeNavigation(ParticleEnv):
         table = core.make_entities(size=[self.agent_size] * n, mass=[1.0] * n, movable=[True] * n,
                                    collide=[True] * n)
         object.__setattr__(self, "agent_table", table)
-        others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int32).reshape(n, n - 1)
-        object.__setattr__(self, "_others", others)
 
     def __hash__(self):
         return hash((type(self), self.n_agents, self.n_landmarks, self.agent_size))
@@ -65,33 +63,38 @@ class CooperativeNavigation(ParticleEnv):
         n = self.n_agents
         return (4 + 2 * self.n_landmarks + 2 * (n - 1) + DIM_C * (n - 1),) * n
 
-    def reset(self, key: jax.Array, params: core.WorldParams | None = None):
-        pos = core.uniform(key, (self.n_agents + self.n_landmarks, 2), -1.0, 1.0)
-        state = CoopNavState(p_pos=pos, p_vel=jnp.zeros_like(pos), t=jnp.zeros((), jnp.int32))
+    # Arrays carry ``nb`` trailing batch axes (``*b``); see envs_jax.core.
+    def _reset_impl(self, key: jax.Array, params: core.WorldParams, nb: int):
+        shape = (self.n_agents + self.n_landmarks, 2)
+        pos = per_env(lambda k: core.uniform(k, shape, -1.0, 1.0), nb)(key)
+        state = CoopNavState(p_pos=pos, p_vel=jnp.zeros_like(pos), t=jnp.zeros(pos.shape[2:], jnp.int32))
         return self._observe(state), state
 
-    def step(self, key: jax.Array, state: CoopNavState, actions: jax.Array, params: core.WorldParams | None = None):
+    def _step_impl(self, key: jax.Array, state: CoopNavState, actions: jax.Array, params: core.WorldParams,
+                   nb: int):
         del key  # deterministic
-        params = self._params(params)
         n = self.n_agents
         pos, vel = core.physics_step(state.p_pos[:n], state.p_vel[:n], actions, self.agent_table, n, params)
-        state = state.replace(p_pos=state.p_pos.at[:n].set(pos), p_vel=state.p_vel.at[:n].set(vel), t=state.t + 1)
-        return self._observe(state), state, self._reward(state), jnp.zeros((n,), bool), {}
+        state = state.replace(p_pos=jnp.concatenate([pos, state.p_pos[n:]], axis=0),
+                              p_vel=jnp.concatenate([vel, state.p_vel[n:]], axis=0), t=state.t + 1)
+        reward = self._reward(state)
+        return self._observe(state), state, reward, jnp.zeros(reward.shape, bool), {}
 
     def _reward(self, state: CoopNavState) -> jax.Array:
         n = self.n_agents
         pa, pl = state.p_pos[:n], state.p_pos[n:]
-        d_al = jnp.sqrt(jnp.sum(jnp.square(pa[:, None] - pl[None]), -1))  # [A, L]
-        cover = -jnp.sum(jnp.min(d_al, axis=0))
-        d_aa = jnp.sqrt(jnp.sum(jnp.square(pa[:, None] - pa[None]), -1))
+        d_al = core.norm(pl[None] - pa[:, None], axis=2)  # [A, L]
+        cover = -core.sum_axis(core.min_axis(d_al, axis=0), axis=0)
+        d_aa = core.norm(pa[:, None] - pa[None], axis=2)
         # Every agent collides with itself (distance 0), as in the reference.
-        hits = jnp.sum(d_aa < 2 * self.agent_size, axis=1).astype(pa.dtype)
+        hits = core.sum_axis((d_aa < 2 * self.agent_size).astype(jnp.int32), axis=1).astype(pa.dtype)
         return cover - hits
 
     def _observe(self, state: CoopNavState) -> jax.Array:
         n = self.n_agents
+        batch = state.p_pos.shape[2:]
         pa, va, pl = state.p_pos[:n], state.p_vel[:n], state.p_pos[n:]
-        rel_l = (pl[None] - pa[:, None]).reshape(n, -1)
-        rel_o = (pa[self._others] - pa[:, None]).reshape(n, -1)
-        comm = jnp.zeros((n, DIM_C * (n - 1)), pa.dtype)
+        rel_l = (pl[None] - pa[:, None]).reshape((n, -1) + batch)
+        rel_o = core.off_diagonal(pa[None] - pa[:, None]).reshape((n, -1) + batch)  # p_j - p_i, j != i
+        comm = jnp.zeros((n, DIM_C * (n - 1)) + batch, pa.dtype)
         return jnp.concatenate([va, pa, rel_l, rel_o, comm], axis=1)

@@ -3,8 +3,21 @@
 Semantics follow the authors' fork of the multi-agent particle environments
 (see ``shared/SPEC.md``): discrete one-hot actions, the double ``accel``
 factor, soft pairwise contact forces, damping, speed caps and Euler
-integration.  Every function is shape-polymorphic in the number of entities
-and is meant to be ``vmap``ped over rollouts.
+integration.
+
+Layout: every array has its *leading* axes explicit (entity, coordinate,
+feature) and may carry any number of *trailing* batch axes, written ``*b``
+below: ``p_pos`` is ``[E, 2, *b]``.  A single environment has ``b = ()``
+(the documented shapes, e.g. ``[E, 2]``).  The scenarios' ``vmap`` rule (see
+:func:`envs_jax.base.vectorised`) runs the very same functions once with
+the rollout axis trailing, so that the minor (contiguous) axis of every
+array is the batch: on CPU that is what lets XLA fill the vector lanes
+instead of working on rows of length 2.  For the same reason reductions over
+the small entity axes are unrolled into elementwise operations
+(:func:`sum_axis` and friends): XLA's CPU reduce over a non-minor axis runs
+an order of magnitude slower.  These are static reductions over an array
+axis, not per-agent code: every agent is still computed by the same array
+operation.
 
 Static entity properties (size, mass, ...) are plain numpy arrays held by the
 scenario; they enter ``jit`` as constants.  The dtype of the computation is
@@ -93,43 +106,121 @@ def make_entities(
     return table
 
 
+# ------------------------------------------------------------ layout helpers
+def trail(x, nb: int) -> np.ndarray:
+    """A static array with ``nb`` trailing singleton axes, to broadcast against ``*b``."""
+    x = np.asarray(x)
+    return x.reshape(x.shape + (1,) * nb)
+
+
+def sum_axis(x: jax.Array, axis: int) -> jax.Array:
+    """``sum`` over a small static axis, unrolled (exact left-to-right order)."""
+    parts = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
+    out = parts[0]
+    for p in parts[1:]:
+        out = out + p
+    return out
+
+
+def min_axis(x: jax.Array, axis: int) -> jax.Array:
+    parts = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
+    out = parts[0]
+    for p in parts[1:]:
+        out = jnp.minimum(out, p)
+    return out
+
+
+def any_axis(x: jax.Array, axis: int) -> jax.Array:
+    parts = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
+    out = parts[0]
+    for p in parts[1:]:
+        out = out | p
+    return out
+
+
+def norm(v: jax.Array, axis: int) -> jax.Array:
+    """Euclidean norm over a coordinate axis of length 2."""
+    x = jax.lax.index_in_dim(v, 0, axis, keepdims=False)
+    y = jax.lax.index_in_dim(v, 1, axis, keepdims=False)
+    return jnp.sqrt(x * x + y * y)
+
+
+def one_hot(idx: jax.Array, n: int, dtype) -> jax.Array:
+    """``[N, *b]`` integers -> ``[N, n, *b]`` one-hot (out of range, e.g. ``-1``: zeros)."""
+    return (idx[:, None] == trail(np.arange(n), idx.ndim - 1)).astype(dtype)
+
+
+def take_rows(x: jax.Array, idx: jax.Array) -> jax.Array:
+    """``x[idx]`` along the leading axis with per-batch indices, by exact selection.
+
+    Args:
+      x: ``[N, *f, *b]``.
+      idx: ``[M, *b]`` integers in ``0..N-1``.
+    Returns:
+      ``[M, *f, *b]``.
+    """
+    n_feat = x.ndim - idx.ndim
+    m = idx.reshape(idx.shape[:1] + (1,) * n_feat + idx.shape[1:])
+    out = jnp.zeros(idx.shape[:1] + x.shape[1:], x.dtype)
+    for j in range(x.shape[0]):
+        out = jnp.where(m == j, x[j][None], out)
+    return out
+
+
+def take_index(x: jax.Array, idx: jax.Array, axis: int = 1) -> jax.Array:
+    """Entry ``idx`` of a small static ``axis`` (``idx`` has ``x``'s shape without it).
+
+    An index out of range (e.g. ``-1``) gives entry 0, as a clamped gather would.
+    """
+    out = jax.lax.index_in_dim(x, 0, axis, keepdims=False)
+    for j in range(1, x.shape[axis]):
+        out = jnp.where(idx == j, jax.lax.index_in_dim(x, j, axis, keepdims=False), out)
+    return out
+
+
+# ------------------------------------------------------------------- physics
 def move_direction(actions: jax.Array, dtype) -> jax.Array:
     """Movement direction ``u = (a[1] - a[2], a[3] - a[4])`` of integer actions.
 
     Args:
-      actions: ``[A]`` integers in ``0..4``.
+      actions: ``[A, *b]`` integers in ``0..4``.
     Returns:
-      ``[A, 2]`` direction with entries in ``{-1, 0, 1}``.
+      ``[A, 2, *b]`` direction with entries in ``{-1, 0, 1}``.
     """
-    onehot = jax.nn.one_hot(actions, N_MOVE_ACTIONS, dtype=dtype)
-    return jnp.stack([onehot[:, 1] - onehot[:, 2], onehot[:, 3] - onehot[:, 4]], axis=-1)
+    def is_(k):
+        return (actions == k).astype(dtype)
+
+    return jnp.stack([is_(1) - is_(2), is_(3) - is_(4)], axis=1)
 
 
 def action_force(actions: jax.Array, table: EntityTable, n_agents: int, dtype) -> jax.Array:
-    """Force of the agents' movement actions, ``[E, 2]`` (zero for non-agents).
+    """Force of the agents' movement actions, ``[E, 2, *b]`` (zero for non-agents).
 
     The reference multiplies the direction by a sensitivity (the agent's accel,
     or 5 without one) and then the force by ``mass * accel`` (or ``mass``):
     with accel 1.5 the force is ``2.25 * mass * direction``.
     """
+    nb = actions.ndim - 1
     accel = table.accel[:n_agents]
     has_accel = ~np.isnan(accel)
     sensitivity = np.where(has_accel, accel, DEFAULT_SENSITIVITY)
     gain = table.mass[:n_agents] * np.where(has_accel, accel, 1.0) * sensitivity
     gain = np.where(table.movable[:n_agents], gain, 0.0)
-    force = move_direction(actions, dtype) * jnp.asarray(gain, dtype)[:, None]
+    force = move_direction(actions, dtype) * jnp.asarray(trail(gain, nb)[:, None], dtype)
     pad = table.n - n_agents
-    return jnp.concatenate([force, jnp.zeros((pad, 2), dtype)], axis=0) if pad else force
+    if not pad:
+        return force
+    return jnp.concatenate([force, jnp.zeros((pad,) + force.shape[1:], dtype)], axis=0)
 
 
 def pairwise_offsets(p_pos: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Offset and distance tables.
+    """Offset and distance tables of ``p_pos`` ``[E, 2, *b]``.
 
     Returns:
-      ``delta[i, j] = p_i - p_j`` of shape ``[E, E, 2]`` and its norm ``[E, E]``.
+      ``delta[i, j] = p_i - p_j`` of shape ``[E, E, 2, *b]`` and its norm ``[E, E, *b]``.
     """
-    delta = p_pos[:, None, :] - p_pos[None, :, :]
-    return delta, jnp.sqrt(jnp.sum(delta * delta, axis=-1))
+    delta = p_pos[:, None] - p_pos[None, :]
+    return delta, norm(delta, axis=2)
 
 
 def _contact_pairs(table: EntityTable) -> np.ndarray:
@@ -149,7 +240,7 @@ def _contact_pairs(table: EntityTable) -> np.ndarray:
 def contact_force(
     p_pos: jax.Array, table: EntityTable, params: WorldParams, collide_idx: np.ndarray | None = None
 ) -> jax.Array:
-    """Soft contact forces on every entity, ``[E, 2]``.
+    """Soft contact forces on every entity, ``[E, 2, *b]``.
 
     ``pen = k * logaddexp(0, -(dist - (s_i + s_j)) / k)`` and
     ``f_ij = contact_force * (p_i - p_j) / dist * pen``.  Only entities listed
@@ -160,6 +251,7 @@ def contact_force(
         collide_idx = np.nonzero(table.collide)[0]
     collide_idx = np.asarray(collide_idx)
     dtype = p_pos.dtype
+    nb = p_pos.ndim - 2
     out = jnp.zeros_like(p_pos)
     if collide_idx.size < 2:
         return out
@@ -174,17 +266,18 @@ def contact_force(
     gain = _contact_pairs(sub)
     if not gain.any():
         return out
-    pos = p_pos[collide_idx]
+    everyone = np.array_equal(collide_idx, np.arange(table.n))
+    pos = p_pos if everyone else p_pos[collide_idx]
     delta, dist = pairwise_offsets(pos)
-    min_dist = sub.size[:, None] + sub.size[None, :]
+    min_dist = trail(sub.size[:, None] + sub.size[None, :], nb)
     k = params.contact_margin
     # Self pairs have dist 0: give them a harmless distance, their gain is 0.
-    eye = np.eye(len(collide_idx), dtype=bool)
+    eye = trail(np.eye(len(collide_idx), dtype=bool), nb)
     safe_dist = jnp.where(eye, jnp.ones_like(dist), dist)
     pen = jnp.logaddexp(0.0, -(safe_dist - jnp.asarray(min_dist, dtype)) / k) * k
-    f = params.contact_force * delta / safe_dist[..., None] * pen[..., None]
-    force = jnp.sum(jnp.asarray(gain, dtype)[..., None] * f, axis=1)
-    return out.at[collide_idx].set(force)
+    f = params.contact_force * delta / safe_dist[:, :, None] * pen[:, :, None]
+    force = sum_axis(jnp.asarray(trail(gain, nb)[:, :, None], dtype) * f, axis=1)
+    return force if everyone else out.at[collide_idx].set(force)
 
 
 def integrate(
@@ -194,18 +287,21 @@ def integrate(
 
     ``v *= 1 - damping; v += F / m * dt``; a speed above ``max_speed`` is
     rescaled to it; ``p += v * dt``.  Immovable entities are left unchanged.
+    Arrays are ``[E, 2, *b]``.
     """
     dtype = p_pos.dtype
-    mass = jnp.asarray(table.mass, dtype)[:, None]
+    nb = p_pos.ndim - 2
+    mass = jnp.asarray(trail(table.mass, nb)[:, None], dtype)
     vel = p_vel * (1 - params.damping)
     vel = vel + (force / mass) * params.dt
     if np.isfinite(table.max_speed[table.movable]).any():
-        max_speed = jnp.asarray(np.where(np.isfinite(table.max_speed), table.max_speed, 0.0), dtype)
+        finite = np.isfinite(table.max_speed)
+        max_speed = jnp.asarray(trail(np.where(finite, table.max_speed, 0.0), nb), dtype)
         speed = jnp.sqrt(jnp.square(vel[:, 0]) + jnp.square(vel[:, 1]))
-        capped = jnp.isfinite(jnp.asarray(table.max_speed)) & (speed > max_speed)
+        capped = trail(finite, nb) & (speed > max_speed)
         safe_speed = jnp.where(capped, speed, 1.0)
         vel = jnp.where(capped[:, None], vel / safe_speed[:, None] * max_speed[:, None], vel)
-    movable = jnp.asarray(table.movable)[:, None]
+    movable = trail(table.movable, nb)[:, None]
     vel = jnp.where(movable, vel, p_vel)
     pos = jnp.where(movable, p_pos + vel * params.dt, p_pos)
     return pos, vel
@@ -223,18 +319,19 @@ def physics_step(
     """One world step: action forces, contact forces, integration.
 
     Args:
-      p_pos, p_vel: ``[E, 2]``.
-      actions: ``[n_agents]`` integer movement actions.
+      p_pos, p_vel: ``[E, 2, *b]``.
+      actions: ``[n_agents, *b]`` integer movement actions.
       move_mask: optional static ``[n_agents]`` bool, agents whose action is
         a movement (others, e.g. speaking towers, exert no force).
     Returns:
       New ``(p_pos, p_vel)``.
     """
     dtype = p_pos.dtype
+    nb = p_pos.ndim - 2
     force = action_force(actions, table, n_agents, dtype)
     if move_mask is not None:
         mask = np.concatenate([np.asarray(move_mask, bool), np.zeros(table.n - n_agents, bool)])
-        force = jnp.where(jnp.asarray(mask)[:, None], force, 0.0)
+        force = jnp.where(trail(mask, nb)[:, None], force, 0.0)
     force = force + contact_force(p_pos, table, params)
     return integrate(p_pos, p_vel, force, table, params)
 
@@ -243,6 +340,18 @@ def uniform(key: jax.Array, shape, low: float, high: float, dtype=None) -> jax.A
     """Uniform samples in ``[low, high)`` in the default float dtype."""
     dtype = dtype or jnp.zeros(()).dtype
     return jax.random.uniform(key, shape, dtype=dtype, minval=low, maxval=high)
+
+
+def uniform_from_bits(bits: jax.Array, low: float, high: float, dtype=None) -> jax.Array:
+    """Uniform floats in ``[low, high)`` from ``uint32`` random bits (23-bit resolution).
+
+    Lets one ``jax.random.bits`` call feed several draws (positions and
+    colours), which costs a third of separate split/uniform/randint calls.
+    """
+    dtype = dtype or jnp.zeros(()).dtype
+    mantissa = jax.lax.shift_right_logical(bits, np.uint32(9)) | np.uint32(0x3F800000)
+    unit = jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0  # [0, 1)
+    return (low + (high - low) * unit.astype(dtype)).astype(dtype)
 
 
 def off_diagonal(x: jax.Array) -> jax.Array:
@@ -257,23 +366,43 @@ def off_diagonal(x: jax.Array) -> jax.Array:
     return flat.reshape((n - 1, n + 1) + rest)[:, :n].reshape((n, n - 1) + rest)
 
 
-def rank_by_distance(dist: jax.Array) -> jax.Array:
-    """Nearest-first order along the last axis, ties broken by index.
+def distance_ranks(dist: jax.Array) -> jax.Array:
+    """Nearest-first rank of every entity in its row, ties broken by index.
 
     Computed by pairwise comparison (no sort), which vectorises well for the
     handful of entities an agent sees.
 
     Args:
-      dist: ``[..., K]`` distances.
+      dist: ``[N, K, *b]`` distances (row ``n`` ranks its ``K`` entities).
     Returns:
-      ``[..., K, K]`` permutation matrix ``P`` with ``P[..., r, j] = 1`` when
-      entity ``j`` is the ``r``-th nearest; ``P @ x`` sorts ``x``.
+      ``[N, K, *b]`` int32: 0 for the nearest, ``K - 1`` for the farthest.
     """
-    k = dist.shape[-1]
-    idx = np.arange(k)
-    di = dist[..., :, None]
-    dj = dist[..., None, :]
+    k = dist.shape[1]
+    nb = dist.ndim - 2
+    di = dist[:, :, None]  # [N, i, 1]
+    dj = dist[:, None, :]  # [N, 1, j]
     # j comes before i when closer, or equally close with a lower index.
-    before = (dj < di) | ((dj == di) & (idx[None, :] < idx[:, None]))
-    rank = jnp.sum(before, axis=-1)  # [..., K] rank of entity i
-    return (rank[..., None, :] == idx[:, None]).astype(dist.dtype)
+    lower = trail(np.arange(k)[None, :] < np.arange(k)[:, None], nb)
+    before = (dj < di) | ((dj == di) & lower)
+    # A real reduce, not an unrolled sum: XLA then materialises the ranks
+    # instead of fusing (and so recomputing) them into every consumer.
+    return jnp.sum(before.astype(jnp.int32), axis=2)
+
+
+def gather_by_rank(ranks: jax.Array, feats: jax.Array, n_keep: int) -> jax.Array:
+    """The features of the ``n_keep`` nearest entities of every row, nearest first.
+
+    Args:
+      ranks: ``[N, K, *b]`` from :func:`distance_ranks`.
+      feats: ``[N, K, F, *b]`` per-entity features.
+    Returns:
+      ``[N, n_keep, F, *b]``: row ``r`` holds the features of the entity of rank
+      ``r`` (exact copies, selected, not multiplied).
+    """
+    nb = ranks.ndim - 2
+    slots = trail(np.arange(n_keep), nb)  # [R, 1...]
+    out = jnp.zeros(feats.shape[:1] + (n_keep,) + feats.shape[2:], feats.dtype)
+    for k in range(ranks.shape[1]):  # unrolled over the K entities of the row
+        hit = ranks[:, k][:, None] == slots  # [N, R, *b]
+        out = jnp.where(hit[:, :, None], feats[:, k][:, None], out)
+    return out

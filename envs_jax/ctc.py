@@ -15,7 +15,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax import core
-from envs_jax.base import ParticleEnv, check_count, check_positive
+from envs_jax.base import ParticleEnv, check_count, check_positive, per_env
 
 PARKED = -999.0  # where a picked-up treasure waits for one step
 TREASURE_BOUND = 0.95
@@ -65,6 +65,7 @@ class CooperativeTreasureCollection(ParticleEnv):
     treasure_size: float = 0.025
     name = "ctc"
     default_max_steps = 100
+    materialise_outputs = True  # see ParticleEnv: 2.3x faster at batch 8192
 
     def __post_init__(self):
         check_count("n_collectors", self.n_collectors)
@@ -120,73 +121,92 @@ class CooperativeTreasureCollection(ParticleEnv):
         return (collector,) * self.n_collectors + (deposit,) * self.n_deposits
 
     # -- dynamics ------------------------------------------------------------
-    def reset(self, key: jax.Array, params: core.WorldParams | None = None):
+    # Arrays carry ``nb`` trailing batch axes (``*b``); see envs_jax.core.
+    def _reset_draws(self, key: jax.Array):
         k_agent, k_treasure, k_colour = jax.random.split(key, 3)
         a, t = self.n_agents, self.n_treasures
         agent_pos = core.uniform(k_agent, (a, 2), -1.0, 1.0)
         treasure_pos = core.uniform(k_treasure, (t, 2), -TREASURE_BOUND, TREASURE_BOUND, agent_pos.dtype)
+        colour = jax.random.randint(k_colour, (t,), 0, self.n_colours, jnp.int32)
+        return agent_pos, treasure_pos, colour
+
+    def _respawn_draws(self, key: jax.Array):
+        """Fresh position and colour of every treasure (used where one respawns)."""
+        bits = jax.random.bits(key, (self.n_treasures, 3), jnp.uint32)
+        pos = core.uniform_from_bits(bits[:, :2], -TREASURE_BOUND, TREASURE_BOUND)
+        # The colour from the top bits: bias below 2**-30 for a handful of colours.
+        colour = (jax.lax.shift_right_logical(bits[:, 2], np.uint32(2)) % np.uint32(self.n_colours))
+        return pos, colour.astype(jnp.int32)
+
+    def _reset_impl(self, key: jax.Array, params: core.WorldParams, nb: int):
+        agent_pos, treasure_pos, colour = per_env(self._reset_draws, nb)(key)
+        batch = agent_pos.shape[2:]
+        a, t = self.n_agents, self.n_treasures
+        pos = jnp.concatenate([agent_pos, treasure_pos], axis=0)
         state = CTCState(
-            p_pos=jnp.concatenate([agent_pos, treasure_pos], axis=0),
-            p_vel=jnp.zeros((a + t, 2), agent_pos.dtype),
-            t=jnp.zeros((), jnp.int32),
-            holding=jnp.full((a,), -1, jnp.int32),
-            treasure_colour=jax.random.randint(k_colour, (t,), 0, self.n_colours, jnp.int32),
-            treasure_alive=jnp.ones((t,), bool),
+            p_pos=pos,
+            p_vel=jnp.zeros_like(pos),
+            t=jnp.zeros(batch, jnp.int32),
+            holding=jnp.full((a,) + batch, -1, jnp.int32),
+            treasure_colour=colour,
+            treasure_alive=jnp.ones((t,) + batch, bool),
         )
         return self._observe(state, self._geometry(state)), state
 
-    def step(self, key: jax.Array, state: CTCState, actions: jax.Array, params: core.WorldParams | None = None):
-        params = self._params(params)
+    def _step_impl(self, key: jax.Array, state: CTCState, actions: jax.Array, params: core.WorldParams, nb: int):
         a = self.n_agents
         pos, vel = core.physics_step(
             state.p_pos[:a], state.p_vel[:a], actions, self.agent_table, a, params
         )
         state = state.replace(
-            p_pos=state.p_pos.at[:a].set(pos), p_vel=state.p_vel.at[:a].set(vel), t=state.t + 1
+            p_pos=jnp.concatenate([pos, state.p_pos[a:]], axis=0),
+            p_vel=jnp.concatenate([vel, state.p_vel[a:]], axis=0),
+            t=state.t + 1,
         )
         geo = self._geometry(state)
         obs = self._observe(state, geo)
         reward = self._reward(state, geo)
-        state = self._post_step(key, state, geo)
-        done = jnp.zeros((a,), bool)
-        return obs, state, reward, done, {}
+        state = self._post_step(key, state, geo, nb)
+        return obs, state, reward, jnp.zeros(reward.shape, bool), {}
 
     def _geometry(self, state: CTCState) -> dict:
         """Distance tables of the current positions (the reference's cache)."""
         a = self.n_agents
         pa, pt = state.p_pos[:a], state.p_pos[a:]
-        rel_agents = pa[None, :, :] - pa[:, None, :]  # [i, j] = p_j - p_i
-        dist_agents = jnp.sqrt(jnp.sum(rel_agents * rel_agents, -1))
-        rel_treasures = pt[None, :, :] - pa[:, None, :]  # [i, t] = p_t - p_i
-        dist_treasures = jnp.sqrt(jnp.sum(rel_treasures * rel_treasures, -1))
-        return dict(rel_agents=rel_agents, dist_agents=dist_agents,
-                    rel_treasures=rel_treasures, dist_treasures=dist_treasures)
+        rel_agents = pa[None] - pa[:, None]  # [i, j, 2] = p_j - p_i
+        rel_treasures = pt[None] - pa[:, None]  # [i, t, 2] = p_t - p_i
+        geo = dict(rel_agents=rel_agents, dist_agents=core.norm(rel_agents, axis=2),
+                   rel_treasures=rel_treasures, dist_treasures=core.norm(rel_treasures, axis=2))
+        geo["hit_aa"], geo["hit_ct"] = self._collisions(geo)
+        return geo
 
     def _observe(self, state: CTCState, geo: dict) -> jax.Array:
         c, d, nc = self.n_collectors, self.n_deposits, self.n_colours
         a = self.n_agents
         dtype = state.p_pos.dtype
+        nb = state.p_pos.ndim - 2
+        batch = state.p_pos.shape[2:]
         pa, va = state.p_pos[:a], state.p_vel[:a]
-        held = jax.nn.one_hot(state.holding[:c], nc, dtype=dtype)  # -1 -> zeros
+        held = core.one_hot(state.holding[:c], nc, dtype)  # [C, nc]; -1 -> zeros
         # 4-vector shown to others: collector [0, held], deposit [own colour, 0].
+        deposit_code = np.concatenate([np.eye(nc)[np.arange(d) % nc], np.zeros((d, nc))], axis=1)
         encoding = jnp.concatenate([
-            jnp.concatenate([jnp.zeros((c, nc), dtype), held], axis=1),
-            jnp.concatenate([jnp.eye(nc, dtype=dtype)[np.arange(d) % nc], jnp.zeros((d, nc), dtype)], axis=1),
+            jnp.concatenate([jnp.zeros_like(held), held], axis=1),
+            jnp.broadcast_to(jnp.asarray(core.trail(deposit_code, nb), dtype), (d, 2 * nc) + batch),
         ], axis=0)
         # Features of every other agent j as seen by i, [A, A-1, F] (j != i, index order).
-        per_j = jnp.concatenate([va, encoding], axis=-1)
+        per_j = jnp.concatenate([va, encoding], axis=1)
         per_pair = jnp.concatenate(
-            [geo["rel_agents"], jnp.broadcast_to(per_j[None], (a,) + per_j.shape)], axis=-1)
-        feats_o = core.off_diagonal(per_pair)
-        order = core.rank_by_distance(core.off_diagonal(geo["dist_agents"]))[:, : self.n_visible_agents]
-        seen_o = jnp.sum(order[..., None] * feats_o[:, None, :, :], axis=2).reshape(a, -1)
+            [geo["rel_agents"], jnp.broadcast_to(per_j[None], (a,) + per_j.shape)], axis=2)
+        ranks = core.distance_ranks(core.off_diagonal(geo["dist_agents"]))
+        seen_o = core.gather_by_rank(ranks, core.off_diagonal(per_pair), self.n_visible_agents)
+        seen_o = seen_o.reshape((a, -1) + batch)
 
-        colour = jax.nn.one_hot(state.treasure_colour, nc, dtype=dtype)
+        colour = core.one_hot(state.treasure_colour, nc, dtype)  # [T, nc]
         feats_t = jnp.concatenate(
-            [geo["rel_treasures"], jnp.broadcast_to(colour, (a,) + colour.shape)], axis=-1
-        )
-        order_t = core.rank_by_distance(geo["dist_treasures"])[:, : self.n_visible_treasures]
-        seen_t = jnp.sum(order_t[..., None] * feats_t[:, None, :, :], axis=2).reshape(a, -1)
+            [geo["rel_treasures"], jnp.broadcast_to(colour[None], (a,) + colour.shape)], axis=2)
+        ranks_t = core.distance_ranks(geo["dist_treasures"])
+        seen_t = core.gather_by_rank(ranks_t, feats_t, self.n_visible_treasures).reshape((a, -1) + batch)
 
         collector_obs = jnp.concatenate([pa[:c], va[:c], held, seen_o[:c], seen_t[:c]], axis=1)
         deposit_obs = jnp.concatenate([pa[c:], va[c:], seen_o[c:], seen_t[c:]], axis=1)
@@ -194,8 +214,9 @@ class CooperativeTreasureCollection(ParticleEnv):
 
     def _collisions(self, geo: dict):
         c = self.n_collectors
+        nb = geo["dist_agents"].ndim - 2
         size = self.agent_table.size
-        min_aa = size[:, None] + size[None, :]
+        min_aa = core.trail(size[:, None] + size[None, :], nb)
         hit_aa = geo["dist_agents"] < jnp.asarray(min_aa, geo["dist_agents"].dtype)
         hit_ct = geo["dist_treasures"][:c] < (self.collector_size + self.treasure_size)
         return hit_aa, hit_ct
@@ -203,64 +224,72 @@ class CooperativeTreasureCollection(ParticleEnv):
     def _reward(self, state: CTCState, geo: dict) -> jax.Array:
         c, d = self.n_collectors, self.n_deposits
         dtype = state.p_pos.dtype
-        hit_aa, hit_ct = self._collisions(geo)
+        nb = state.p_pos.ndim - 2
+        hit_aa, hit_ct = geo["hit_aa"], geo["hit_ct"]
         holding = state.holding[:c]
         empty = holding < 0
-        holds = holding[:, None] == np.arange(d)[None, :]  # [C, D]
+        holds = holding[:, None] == core.trail(np.arange(d), nb)  # [C, D]
         hit_cd = hit_aa[:c, c:]  # collector-deposit
-        global_rew = 5.0 * jnp.sum(hit_ct & empty[:, None]) + 5.0 * jnp.sum(hit_cd & holds)
+
+        def count(x):  # [C, K, *b] bool -> [*b]
+            return core.sum_axis(core.sum_axis(x.astype(jnp.int32), 1), 0)
+
+        global_rew = 5.0 * count(hit_ct & empty[:, None]) + 5.0 * count(hit_cd & holds)
         global_rew = global_rew.astype(dtype)
 
-        hit_cc = hit_aa[:c, :c] & ~np.eye(c, dtype=bool)
+        hit_cc = hit_aa[:c, :c] & core.trail(~np.eye(c, dtype=bool), nb)
         dist_ct = geo["dist_treasures"][:c]
         dist_cd = geo["dist_agents"][:c, c:]
-        to_treasure = jnp.min(dist_ct, axis=1)
-        to_deposit = jnp.take_along_axis(dist_cd, jnp.maximum(holding, 0)[:, None], axis=1)[:, 0]
+        to_treasure = core.min_axis(dist_ct, axis=1)
+        to_deposit = core.take_index(dist_cd, holding, axis=1)
         shaping = jnp.where(empty, to_treasure, to_deposit)
-        collector_rew = global_rew - 5.0 * jnp.sum(hit_cc, axis=1).astype(dtype) - 0.1 * shaping
+        n_hits = core.sum_axis(hit_cc.astype(jnp.int32), 1).astype(dtype)
+        collector_rew = global_rew - 5.0 * n_hits - 0.1 * shaping
 
-        dist_dc = dist_cd.T  # [D, C]
-        holder = holds.T  # [D, C]
-        nearest_holder = jnp.min(jnp.where(holder, dist_dc, jnp.inf), axis=1)
+        dist_dc = jnp.swapaxes(dist_cd, 0, 1)  # [D, C]
+        holder = jnp.swapaxes(holds, 0, 1)  # [D, C]
+        nearest_holder = core.min_axis(jnp.where(holder, dist_dc, jnp.inf), axis=1)
         # Without a holder: norm of the mean offset to the nearest collectors.
         n_near = min(self.n_visible, c)
-        order = core.rank_by_distance(dist_dc)[:, :n_near]  # [D, n_near, C]
-        near = jnp.sum(order, axis=1)  # [D, C] 1 for the n_near nearest
-        offsets = geo["rel_agents"][c:, :c]  # [D, C, 2] = p_c - p_d
-        mean_offset = jnp.sum(near[..., None] * offsets, axis=1) / n_near
-        spread = jnp.sqrt(jnp.sum(mean_offset * mean_offset, axis=-1))
-        deposit_shaping = jnp.where(jnp.any(holder, axis=1), nearest_holder, spread)
+        near = core.distance_ranks(dist_dc) < n_near  # [D, C]
+        offsets = geo["rel_agents"][c:, :c]
+        mean_offset = core.sum_axis(jnp.where(near[:, :, None], offsets, 0.0), axis=1) / n_near
+        spread = core.norm(mean_offset, axis=1)
+        deposit_shaping = jnp.where(core.any_axis(holder, axis=1), nearest_holder, spread)
         deposit_rew = global_rew - 0.1 * deposit_shaping
         return jnp.concatenate([collector_rew, deposit_rew])
 
-    def _post_step(self, key: jax.Array, state: CTCState, geo: dict) -> CTCState:
+    def _post_step(self, key: jax.Array, state: CTCState, geo: dict, nb: int) -> CTCState:
         """Pick-ups, respawns and drops, in the reference's order."""
         c, a = self.n_collectors, self.n_agents
-        k_pos, k_colour = jax.random.split(key)
-        hit_aa, hit_ct = self._collisions(geo)
+        hit_aa, hit_ct = geo["hit_aa"], geo["hit_ct"]
         dtype = state.p_pos.dtype
         holding = state.holding[:c]
         alive = state.treasure_alive
         pos_t = state.p_pos[a:]
         colour = state.treasure_colour
-        respawn_pos = core.uniform(k_pos, pos_t.shape, -TREASURE_BOUND, TREASURE_BOUND, dtype)
-        respawn_colour = jax.random.randint(k_colour, colour.shape, 0, self.n_colours, jnp.int32)
+        respawn_pos, respawn_colour = per_env(self._respawn_draws, nb)(key)
+        respawn_pos = respawn_pos.astype(dtype)
+        earlier = core.trail(np.tri(c, k=-1, dtype=bool), nb)  # [i, j]: j < i
         new_alive, new_pos, new_colour = [], [], []
-        for t in range(self.n_treasures):
-            cand = hit_ct[:, t] & (holding < 0)
-            picked = alive[t] & jnp.any(cand)
-            first = jnp.argmax(cand)  # lowest index among candidates
-            holding = jnp.where(picked & (np.arange(c) == first), colour[t], holding)
+        for t in range(self.n_treasures):  # the reference's sequential order over treasures
+            cand = hit_ct[:, t] & (holding < 0)  # [C]
+            # (real reduces: they make XLA materialise each treasure's result
+            # instead of re-deriving the whole chain inside every consumer)
+            picked = alive[t] & jnp.any(cand, axis=0)
+            # the lowest-index candidate: no candidate before it
+            first = cand & ~jnp.any(earlier & cand[None], axis=1)
+            holding = jnp.where(picked & first, colour[t], holding)
             new_alive.append(jnp.where(alive[t], ~picked, True))
-            new_pos.append(jnp.where(alive[t], jnp.where(picked, jnp.full((2,), PARKED, dtype), pos_t[t]),
-                                     respawn_pos[t]))
+            parked = jnp.where(picked[None], jnp.asarray(PARKED, dtype), pos_t[t])
+            new_pos.append(jnp.where(alive[t][None], parked, respawn_pos[t]))
             new_colour.append(jnp.where(alive[t], colour[t], respawn_colour[t]))
         # Drops use the same (pre-hook) distances, including fresh pick-ups.
-        at_deposit = jnp.take_along_axis(hit_aa[:c, c:], jnp.maximum(holding, 0)[:, None], axis=1)[:, 0]
+        at_deposit = core.take_index(hit_aa[:c, c:], holding, axis=1)
         holding = jnp.where((holding >= 0) & at_deposit, -1, holding)
         return state.replace(
-            p_pos=state.p_pos.at[a:].set(jnp.stack(new_pos)),
-            holding=state.holding.at[:c].set(holding),
+            p_pos=jnp.concatenate([state.p_pos[:a], jnp.stack(new_pos)], axis=0),
+            holding=jnp.concatenate([holding, state.holding[c:]], axis=0),
             treasure_colour=jnp.stack(new_colour),
             treasure_alive=jnp.stack(new_alive),
         )

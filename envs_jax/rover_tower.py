@@ -15,7 +15,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax import core
-from envs_jax.base import ParticleEnv, check_count, check_positive
+from envs_jax.base import ParticleEnv, check_count, check_positive, per_env
 
 DIM_C = 5  # communication symbols
 
@@ -88,68 +88,78 @@ class RoverTower(ParticleEnv):
         """Bound on the *squared* rover-goal distance for the +10 bonus."""
         return 1.5 * (self.agent_size + self.landmark_size)
 
-    def reset(self, key: jax.Array, params: core.WorldParams | None = None):
+    # Arrays carry ``nb`` trailing batch axes (``*b``); see envs_jax.core.
+    def _reset_draws(self, key: jax.Array):
         k_perm, k_goal, k_pos = jax.random.split(key, 3)
-        p, n = self.n_pairs, self.n_agents
-        pos = core.uniform(k_pos, (n + self.n_landmarks, 2), -1.0, 1.0)
+        p = self.n_pairs
+        pos = core.uniform(k_pos, (self.n_agents + self.n_landmarks, 2), -1.0, 1.0)
+        tower_rover = jax.random.permutation(k_perm, p).astype(jnp.int32)
+        tower_goal = jax.random.randint(k_goal, (p,), 0, self.n_landmarks, jnp.int32)
+        return pos, tower_rover, tower_goal
+
+    def _reset_impl(self, key: jax.Array, params: core.WorldParams, nb: int):
+        pos, tower_rover, tower_goal = per_env(self._reset_draws, nb)(key)
+        batch = pos.shape[2:]
         state = RoverTowerState(
             p_pos=pos,
             p_vel=jnp.zeros_like(pos),
-            t=jnp.zeros((), jnp.int32),
-            c=jnp.zeros((n, DIM_C), pos.dtype),
-            tower_rover=jax.random.permutation(k_perm, p).astype(jnp.int32),
-            tower_goal=jax.random.randint(k_goal, (p,), 0, self.n_landmarks, jnp.int32),
+            t=jnp.zeros(batch, jnp.int32),
+            c=jnp.zeros((self.n_agents, DIM_C) + batch, pos.dtype),
+            tower_rover=tower_rover,
+            tower_goal=tower_goal,
         )
         return self._observe(state), state
 
-    def step(self, key: jax.Array, state: RoverTowerState, actions: jax.Array, params: core.WorldParams | None = None):
+    def _step_impl(self, key: jax.Array, state: RoverTowerState, actions: jax.Array, params: core.WorldParams,
+                   nb: int):
         del key  # deterministic
-        params = self._params(params)
         p = self.n_pairs
         dtype = state.p_pos.dtype
         # Rovers have no contacts: action force and integration only.
         force = core.action_force(actions[:p], self.rover_table, p, dtype)
         pos, vel = core.integrate(state.p_pos[:p], state.p_vel[:p], force, self.rover_table, params)
-        speech = jax.nn.one_hot(actions[p:], DIM_C, dtype=dtype)
+        speech = core.one_hot(actions[p:], DIM_C, dtype)
         state = state.replace(
-            p_pos=state.p_pos.at[:p].set(pos),
-            p_vel=state.p_vel.at[:p].set(vel),
-            c=state.c.at[p:].set(speech),
+            p_pos=jnp.concatenate([pos, state.p_pos[p:]], axis=0),
+            p_vel=jnp.concatenate([vel, state.p_vel[p:]], axis=0),
+            c=jnp.concatenate([state.c[:p], speech], axis=0),
             t=state.t + 1,
         )
         obs = self._observe(state)
         reward = self._reward(state)
-        return obs, state, reward, jnp.zeros((self.n_agents,), bool), {}
+        return obs, state, reward, jnp.zeros(reward.shape, bool), {}
 
     def _rover_tower(self, state: RoverTowerState) -> jax.Array:
         """``[n_pairs]`` tower index of every rover (inverse pairing)."""
         p = self.n_pairs
-        return jnp.zeros((p,), jnp.int32).at[state.tower_rover].set(jnp.arange(p, dtype=jnp.int32))
+        nb = state.tower_rover.ndim - 1
+        match = state.tower_rover[None, :] == core.trail(np.arange(p)[:, None], nb)  # [rover, tower]
+        return core.sum_axis(jnp.where(match, core.trail(np.arange(p, dtype=np.int32)[None, :], nb), 0), axis=1)
 
     def _pair_reward(self, state: RoverTowerState) -> jax.Array:
-        p = self.n_pairs
-        rover_pos = state.p_pos[state.tower_rover]
-        goal_pos = state.p_pos[self.n_agents + state.tower_goal]
-        dist2 = jnp.sum(jnp.square(rover_pos - goal_pos), axis=-1)
+        rover_pos = core.take_rows(state.p_pos[: self.n_pairs], state.tower_rover)
+        goal_pos = core.take_rows(state.p_pos[self.n_agents:], state.tower_goal)
+        delta = rover_pos - goal_pos
+        dist2 = jnp.square(delta[:, 0]) + jnp.square(delta[:, 1])
         return -dist2 + jnp.where(dist2 < self.goal_threshold, 10.0, 0.0).astype(dist2.dtype)
 
     def _reward(self, state: RoverTowerState) -> jax.Array:
         pair = self._pair_reward(state)
-        return jnp.concatenate([pair[self._rover_tower(state)], pair])
+        return jnp.concatenate([core.take_rows(pair, self._rover_tower(state)), pair])
 
     def _observe(self, state: RoverTowerState) -> jax.Array:
         p = self.n_pairs
         dtype = state.p_pos.dtype
         rover_tower = self._rover_tower(state)
         rover_obs = jnp.concatenate([
-            jax.nn.one_hot(rover_tower, p, dtype=dtype),
-            state.c[p + rover_tower],
+            core.one_hot(rover_tower, p, dtype),
+            core.take_rows(state.c[p:], rover_tower),
             state.p_pos[:p],
             state.p_vel[:p],
         ], axis=1)
         tower_obs = jnp.concatenate([
-            jax.nn.one_hot(state.tower_rover, p, dtype=dtype),
-            state.p_pos[state.tower_rover],
-            state.p_pos[self.n_agents + state.tower_goal],
+            core.one_hot(state.tower_rover, p, dtype),
+            core.take_rows(state.p_pos[:p], state.tower_rover),
+            core.take_rows(state.p_pos[self.n_agents:], state.tower_goal),
         ], axis=1)
         return self._pad_obs([rover_obs, tower_obs])

@@ -96,22 +96,67 @@ def test_pairwise_offsets():
                                atol=1e-6)
 
 
-def test_rank_by_distance_nearest_first_ties_by_index():
+def test_distance_ranks_nearest_first_ties_by_index():
     # Entities 0 and 2 are exactly equally far (0.5): 0 must come before 2.
-    d = f32([0.5, 0.25, 0.5, 0.125])
-    perm = core.rank_by_distance(d)
-    chex.assert_shape(perm, (4, 4))
-    chex.assert_type(perm, jnp.float32)
+    d = f32([[0.5, 0.25, 0.5, 0.125], [0.0, 0.0, 0.0, 0.0]])
+    ranks = core.distance_ranks(d)
+    chex.assert_shape(ranks, (2, 4))
+    chex.assert_type(ranks, jnp.int32)
     # Order: 3 (0.125), 1 (0.25), 0 (0.5, lower index), 2 (0.5).
-    expected = np.zeros((4, 4), np.float32)
-    for r, j in enumerate([3, 1, 0, 2]):
-        expected[r, j] = 1.0
-    np.testing.assert_array_equal(perm, expected)
-    np.testing.assert_array_equal(perm @ f32([10, 11, 12, 13]), [13, 11, 10, 12])
-    # Batched: leading axes are kept.
-    batched = core.rank_by_distance(f32([[0.5, 0.25, 0.5, 0.125], [0.0, 0.0, 0.0, 0.0]]))
-    chex.assert_shape(batched, (2, 4, 4))
-    np.testing.assert_array_equal(batched[1], np.eye(4))  # all tied: index order
+    np.testing.assert_array_equal(ranks[0], [2, 1, 3, 0])
+    np.testing.assert_array_equal(ranks[1], [0, 1, 2, 3])  # all tied: index order
+    feats = jnp.broadcast_to(f32([10, 11, 12, 13])[None, :, None], (2, 4, 1))
+    got = core.gather_by_rank(ranks, feats, 3)
+    chex.assert_shape(got, (2, 3, 1))
+    np.testing.assert_array_equal(got[0, :, 0], [13, 11, 10])
+    np.testing.assert_array_equal(got[1, :, 0], [10, 11, 12])
+
+
+def test_ranking_with_a_trailing_batch_axis_matches_each_batch_element():
+    # The batch-last layout of the vmap rule: [N, K, *b].
+    d = jax.random.uniform(jax.random.PRNGKey(3), (3, 5, 7))
+    d = d.at[0, 1, 2].set(d[0, 3, 2])  # a tie inside one batch element
+    feats = jax.random.normal(jax.random.PRNGKey(4), (3, 5, 2, 7))
+    ranks = core.distance_ranks(d)
+    got = core.gather_by_rank(ranks, feats, 4)
+    chex.assert_shape(got, (3, 4, 2, 7))
+    for b in range(7):
+        for n in range(3):
+            order = sorted(range(5), key=lambda k: (float(d[n, k, b]), k))
+            np.testing.assert_array_equal(ranks[n, :, b], np.argsort(order))
+            np.testing.assert_array_equal(got[n, :, :, b], feats[n, np.array(order[:4]), :, b])
+
+
+def test_small_axis_helpers():
+    x = jax.random.normal(jax.random.PRNGKey(0), (4, 3, 5))
+    np.testing.assert_allclose(core.sum_axis(x, 1), jnp.sum(x, 1), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(core.min_axis(x, 0), jnp.min(x, 0))
+    np.testing.assert_array_equal(core.any_axis(x > 1.0, 1), jnp.any(x > 1.0, 1))
+    np.testing.assert_allclose(core.norm(x[:, :2], 1), jnp.linalg.norm(x[:, :2], axis=1), rtol=1e-6)
+    idx = i32([[2, -1, 0], [1, 1, 3]])  # [M=2, *b=3] rows of x[:, 0] ([4, *b... ] here b=(5,) -> use 2-D)
+    rows = jax.random.normal(jax.random.PRNGKey(1), (4, 2, 3))  # [N, F, *b]
+    got = core.take_rows(rows, jnp.clip(idx, 0, 3))
+    for m in range(2):
+        for b in range(3):
+            np.testing.assert_array_equal(got[m, :, b], rows[int(jnp.clip(idx, 0, 3)[m, b]), :, b])
+    oh = core.one_hot(idx, 4, jnp.float32)
+    chex.assert_shape(oh, (2, 4, 3))
+    np.testing.assert_array_equal(oh[0, :, 1], 0.0)  # -1 -> zeros
+    np.testing.assert_array_equal(oh[1, :, 2], [0, 0, 0, 1])
+    table = jax.random.normal(jax.random.PRNGKey(2), (2, 4, 3))  # [M, K, *b]
+    got = core.take_index(table, jnp.clip(idx, -1, 3), axis=1)
+    for m in range(2):
+        for b in range(3):
+            np.testing.assert_array_equal(got[m, b], table[m, max(int(idx[m, b]), 0), b])
+
+
+def test_uniform_from_bits_bounds():
+    bits = jax.random.bits(jax.random.PRNGKey(0), (20000,), jnp.uint32)
+    x = core.uniform_from_bits(bits, -0.95, 0.95)
+    assert float(x.min()) >= -0.95 and float(x.max()) < 0.95
+    assert abs(float(x.mean())) < 0.02 and abs(float(x.std()) - 1.9 / np.sqrt(12)) < 0.01
+    edge = core.uniform_from_bits(jnp.array([0, 0xFFFFFFFF], jnp.uint32), 0.0, 1.0)
+    np.testing.assert_allclose(edge, [0.0, 1.0 - 2.0 ** -23], rtol=0, atol=1e-7)
 
 
 def test_uniform_bounds_shape_dtype():
