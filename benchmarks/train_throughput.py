@@ -64,33 +64,48 @@ def main(argv=None) -> None:
     print(f"CTC {args.n_agents} agents, batch {config.batch_size}, hidden {config.critic_hidden_dim}, "
           f"{config.attend_heads} heads, {config.n_rollouts} rollouts x {config.episode_length} steps")
 
-    run = jax.jit(trainer.run, static_argnums=2)
-    state = trainer.init(jax.random.PRNGKey(0))
+    run = jax.jit(trainer.run, static_argnums=2, donate_argnums=0)
+    # (init shares arrays between parameters and targets: copy so each leaf can be donated)
+    state = jax.tree.map(jnp.copy, trainer.init(jax.random.PRNGKey(0)))
     t = time.perf_counter()
     state, _ = run(state, 0, 1)  # first batch: 1,200 transitions, updates start
     jax.block_until_ready(state)
     compile_run = time.perf_counter() - t
 
     k = jnp.int32(config.episode_length - 1)
-    step = jax.jit(trainer.update_iteration)
+    # The state is donated, as it is inside the training scan: otherwise every
+    # call would also copy the replay buffer it carries (about 40 ms here).
+    step = jax.jit(trainer.update_iteration, donate_argnums=0)
     compiled = step.lower(state, k, jax.random.PRNGKey(0)).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
 
+    box = [jax.tree.map(jnp.copy, state)]
+
     def iterations():
-        s = state
+        s = box[0]
         for i in range(args.iters):
             s, _ = compiled(s, k, jax.random.PRNGKey(i))
+        box[0] = s
         return s
 
     jax.block_until_ready(iterations())
     per_iter = min(_time(iterations, args.reps)) / args.iters
     peak = matmul_peak()
 
-    state2, m = run(state, 1, args.batches)  # warm (same shapes: compiled already if batches == 1)
-    jax.block_until_ready(state2)
-    batch_times = _time(lambda: run(state2, 1 + args.batches, args.batches), max(1, args.reps - 1))
+    state, m = run(state, 1, args.batches)  # compiles for this chunk size
+    jax.block_until_ready(state)
+    first = [1 + args.batches]
+
+    def batches():
+        out, _ = run(box2[0], first[0], args.batches)
+        box2[0] = out
+        first[0] += args.batches
+        return out
+
+    box2 = [state]
+    batch_times = _time(batches, max(1, args.reps - 1))
     per_batch = min(batch_times) / args.batches
     updates = int(np.asarray(m["updates_in_batch"]).mean())
 
