@@ -70,16 +70,14 @@ def to_front(tree):
     return jax.tree.map(move, tree)
 
 
-def to_back(tree, batched, axis_size: int, broadcast_scalars: bool = False):
+def to_back(tree, batched, axis_size: int):
     """Inverse of :func:`to_front` for the arguments of a ``vmap`` rule.
 
-    Unbatched leaves are broadcast first, except scalars (they broadcast
-    against any trailing batch by themselves) unless ``broadcast_scalars``.
+    Unbatched leaves are broadcast first (scalars too: a state's ``t`` must
+    come out of the step with the batch axis like every other leaf).
     """
     def move(x, is_batched):
         if not is_batched:
-            if x.ndim == 0 and not broadcast_scalars:
-                return x
             x = jnp.broadcast_to(x, (axis_size,) + x.shape)
         if x.ndim <= 1:
             return x
@@ -92,7 +90,7 @@ def to_back(tree, batched, axis_size: int, broadcast_scalars: bool = False):
 def vectorised(impl, batched_impl=None):
     """``impl(key, *args, nb)`` as a function of one environment with a batch-last ``vmap`` rule.
 
-    Under ``jax.vmap`` the rule broadcasts unbatched array arguments, moves
+    Under ``jax.vmap`` the rule broadcasts unbatched arguments, moves
     the mapped axis of every argument to the end and calls
     ``batched_impl(key, *args)`` on them; by default that is ``impl(...,
     nb=1)`` followed by :func:`to_front` of every output.  Every output of
@@ -108,7 +106,7 @@ def vectorised(impl, batched_impl=None):
 
     @fn.def_vmap
     def rule(axis_size, in_batched, key, *args):
-        key = to_back(key, in_batched[0], axis_size, broadcast_scalars=True)
+        key = to_back(key, in_batched[0], axis_size)
         args = to_back(list(args), list(in_batched[1:]), axis_size)
         out = batched_impl(key, *args)
         return out, jax.tree.map(lambda _: True, out)

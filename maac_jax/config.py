@@ -178,9 +178,30 @@ def default_config(env: str, **overrides) -> MAACConfig:
     return MAACConfig(env=env, **{**ENV_DEFAULTS[env], **overrides})
 
 
+def field_docs() -> dict[str, str]:
+    """One-line description of every field, from the ``Attributes:`` of :class:`MAACConfig`."""
+    docs: dict[str, str] = {}
+    lines = (MAACConfig.__doc__ or "").split("Attributes:")[-1].splitlines()
+    current = None
+    for line in lines:
+        text = line.strip()
+        if not text:
+            continue
+        head, sep, rest = text.partition(": ")
+        if sep and line.startswith("      ") and not line.startswith("        "):
+            current = [n.strip() for n in head.split("/")]
+            for n in current:
+                docs[n] = rest
+        elif current:
+            for n in current:
+                docs[n] += " " + text
+    return docs
+
+
 def add_arguments(parser: argparse.ArgumentParser, defaults: MAACConfig) -> None:
     """Adds one ``--field`` option per config field, defaulting to ``defaults``."""
     hints = typing.get_type_hints(MAACConfig)
+    docs = field_docs()
     group = parser.add_argument_group("MAAC configuration")
     for f in dataclasses.fields(MAACConfig):
         if f.name in ("env", "env_kwargs"):
@@ -189,10 +210,11 @@ def add_arguments(parser: argparse.ArgumentParser, defaults: MAACConfig) -> None
         default = getattr(defaults, f.name)
         hint = hints[f.name]
         if hint is bool:
-            group.add_argument(flag, dest=f.name, default=default, action=argparse.BooleanOptionalAction)
+            group.add_argument(flag, dest=f.name, default=default, action=argparse.BooleanOptionalAction,
+                               help=docs.get(f.name))
         else:
             group.add_argument(flag, dest=f.name, type=hint, default=default, metavar=hint.__name__.upper(),
-                               help=f"(default: {default})")
+                               help=docs.get(f.name))
 
 
 def from_args(args: argparse.Namespace, defaults: MAACConfig, **extra) -> MAACConfig:

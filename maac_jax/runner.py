@@ -187,8 +187,11 @@ class Run:
         self.config = config
         self.options = options
         key = config.replace(n_episodes=config.n_rollouts)
-        self.trainer, self._init, self._chunk = _compiled(key, options.n_seeds)
-        self.trainer = self.trainer._replace(config=config)
+        trainer, self._init, self._chunk = _compiled(key, options.n_seeds)
+        # The cached trainer was built for a 1-batch config (the cache key):
+        # give it this run's config and a ``train`` of this run's length.
+        self.trainer = trainer._replace(
+            config=config, train=lambda k, t=trainer: t.run(t.init(k), 0, config.n_batches))
         self.seeds = [config.seed + i for i in range(options.n_seeds)]
         self.checkpointer = Checkpointer(self.run_dir / "checkpoints", max_to_keep=options.keep_checkpoints)
         self.metrics_path = self.run_dir / "metrics.csv"

@@ -133,3 +133,12 @@ def test_resume_without_saved_buffer_refills_it(tmp_path):
     resumed.train()
     assert resumed.batches_done == 9
     assert np.all(np.isfinite(np.asarray(jax.tree.leaves(resumed.state.critic_params)[0])))
+
+
+def test_run_trainer_has_the_runs_config_and_length(uninterrupted):
+    # The compiled-program cache is keyed on a 1-batch config; the trainer a
+    # Run exposes must still be this run's (9 batches), not the cache key's.
+    trainer = uninterrupted.trainer
+    assert trainer.config == CFG
+    _, metrics = jax.eval_shape(trainer.train, jax.random.PRNGKey(0))
+    assert metrics["episode_return"].shape[0] == CFG.n_batches == 9

@@ -285,6 +285,41 @@ def test_jit_vmap_scan_match_unjitted_python_loop(jitted, name):
 
 
 @pytest.mark.parametrize("name", ["ctc", "rover_tower", "coop_nav"])
+def test_vmap_rule_nested_unbatched_and_batched_params(name):
+    """The batch-last vmap rule: seeds x rollouts, unbatched arguments, per-env params."""
+    env = TimeLimit(envs_jax.make(name))
+    p = env.default_params.replace(max_steps=2)
+    n = env.n_agents
+    keys = jax.random.split(jax.random.PRNGKey(0), 6).reshape(2, 3, 2)
+    _, st = jax.vmap(jax.vmap(lambda k: env.reset(k, p)))(keys)
+    acts = jax.random.randint(jax.random.PRNGKey(1), (2, 3, n), 0, 5)
+    step = lambda k, s, a: env.step(k, s, a, p)  # noqa: E731
+    nested, one = jax.jit(jax.vmap(jax.vmap(step))), jax.jit(step)
+    for _ in range(3):  # crosses an episode boundary
+        out = nested(keys, st, acts)
+        for a in range(2):
+            for b in range(3):
+                single = one(keys[a, b], jax.tree.map(lambda x: x[a, b], st), acts[a, b])
+                for got, want in zip(jax.tree.leaves(single), jax.tree.leaves(out)):
+                    np.testing.assert_allclose(got, np.asarray(want)[a, b], atol=1e-5)
+        st = out[1]
+        keys = jax.vmap(jax.vmap(lambda k: jax.random.split(k)[0]))(keys)
+    # One unbatched state stepped with 4 keys and 4 different dt.
+    _, s = env.reset(jax.random.PRNGKey(3), p)
+    ks = jax.random.split(jax.random.PRNGKey(4), 4)
+    dts = jnp.array([0.1, 0.2, 0.05, 0.3])
+    move = jnp.ones(n, jnp.int32)
+    step_dt = lambda k, dt: env.step(k, s, move, p.replace(dt=dt))  # noqa: E731
+    obs, s4, *_ = jax.jit(jax.vmap(step_dt))(ks, dts)
+    chex.assert_shape(obs, (4, n, env.max_obs_dim))
+    chex.assert_shape(s4.env_state.t, (4,))
+    one_dt = jax.jit(step_dt)
+    for i in range(4):
+        np.testing.assert_allclose(one_dt(ks[i], dts[i])[0], obs[i], atol=1e-6)
+    assert not np.allclose(obs[0], obs[1])  # dt really differs per environment
+
+
+@pytest.mark.parametrize("name", ["ctc", "rover_tower", "coop_nav"])
 def test_same_key_same_trajectory_different_keys_different_resets(jitted, name):
     J = jitted(name)
     inputs = rollout_inputs(J.env.n_agents, seed=5)

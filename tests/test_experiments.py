@@ -54,3 +54,18 @@ def test_evaluate_on_a_folder_that_is_no_run(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         evaluate.main([str(tmp_path)])
     assert e.value.code == 2 and "not a run folder" in capsys.readouterr().err
+
+
+def test_every_option_has_help_from_the_config_docstring(capsys):
+    import dataclasses
+
+    from maac_jax.config import MAACConfig, field_docs
+
+    docs = field_docs()
+    for f in dataclasses.fields(MAACConfig):
+        assert docs.get(f.name), f"MAACConfig.{f.name} is not documented under Attributes:"
+    assert docs["tau"].startswith("soft target update rate")
+    with pytest.raises(SystemExit):
+        train_main("ctc", ctc.__doc__, ["--help"])
+    out = capsys.readouterr().out
+    assert "soft target update rate" in out and "(default: 0.001)" in out
