@@ -8,6 +8,8 @@ host options choose seeds, output folder, chunking and checkpoints, and
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
 
 from maac_jax.config import add_arguments, default_config, from_args
@@ -30,6 +32,28 @@ def build_parser(env: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
+def _terminate_as_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM (``kill``, ``timeout``, a batch scheduler) handled like Ctrl-C.
+
+    The runner then saves a checkpoint of the last completed chunk before
+    exiting, instead of dying with only the last periodic checkpoint.
+    """
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminate_as_interrupt)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(env: str, description: str, argv=None, env_options=None) -> int:
     """Parses ``argv`` and trains; ``env_options(parser)`` may add env-size flags
     and returns a function mapping parsed args to ``env_kwargs``."""
@@ -38,6 +62,15 @@ def main(env: str, description: str, argv=None, env_options=None) -> int:
     to_kwargs = env_options(parser) if env_options else (lambda a: {})
     add_arguments(parser, defaults)
     args = parser.parse_args(argv)
+    try:
+        with sigterm_as_interrupt():
+            return _train(env, args, argv, defaults, to_kwargs, parser)
+    except KeyboardInterrupt:
+        print("interrupted; the last checkpoint is in the run folder", file=sys.stderr)
+        return 130
+
+
+def _train(env, args, argv, defaults, to_kwargs, parser) -> int:
     try:
         if args.resume:
             overrides = dict(progress=not args.no_progress, plot=not args.no_plot)
@@ -55,8 +88,5 @@ def main(env: str, description: str, argv=None, env_options=None) -> int:
         run_dir = run.train()
     except ValueError as e:  # configuration problems: one clear line, no traceback
         parser.exit(2, f"error: {e}\n")
-    except KeyboardInterrupt:
-        print("interrupted; the last checkpoint is in the run folder", file=sys.stderr)
-        return 130
     print(f"done: {run_dir}")
     return 0

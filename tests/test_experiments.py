@@ -69,3 +69,21 @@ def test_every_option_has_help_from_the_config_docstring(capsys):
         train_main("ctc", ctc.__doc__, ["--help"])
     out = capsys.readouterr().out
     assert "soft target update rate" in out and "(default: 0.001)" in out
+
+
+def test_sigterm_is_handled_like_ctrl_c():
+    # The runner saves a checkpoint on KeyboardInterrupt (tests/test_checkpoint.py);
+    # experiments turn SIGTERM (kill, timeout, schedulers) into one.
+    import os
+    import signal
+
+    from experiments.common import sigterm_as_interrupt
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with sigterm_as_interrupt():
+            os.kill(os.getpid(), signal.SIGTERM)
+            import time
+
+            time.sleep(5)  # the handler raises long before this ends
+    assert signal.getsignal(signal.SIGTERM) is before
