@@ -214,11 +214,8 @@ class TimeLimit:
         episode_return = state.episode_return + reward
         truncated = env_state.t >= params.max_steps
 
-        def restart(_):
-            reset_obs, reset_state = self.env._reset_impl(key_reset, params, nb=nb)
-            return reset_obs, reset_state
-
-        obs, env_state = jax.lax.cond(truncated, restart, lambda _: (next_obs, env_state), None)
+        obs, env_state = jax.lax.cond(truncated, lambda _: self.env._reset_impl(key_reset, params, nb=nb),
+                                      lambda _: (next_obs, env_state), None)
         return self._finish(obs, env_state, reward, done, info, next_obs, truncated, episode_return, truncated)
 
     def _step_batched(self, key, state, actions, params):
