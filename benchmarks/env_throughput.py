@@ -10,12 +10,14 @@ where each scan iteration draws random actions inside the jit, steps the
 that XLA cannot drop any of it, in one of two ways (``--consume``):
 
 - ``sum`` (default): the sums of the observations, the ``next_obs`` and the
-  rewards are added into the carry every step;
+  rewards are added into the carry every step.  Every element is computed,
+  but a full sum does not care about layout: XLA sums the envs' batch-last
+  arrays directly and never builds the batch-major ``[B, A, D]`` copy;
 - ``carry``: the observation and ``next_obs`` are kept in the scan carry (as
   a rollout keeps them for the policy and the buffer) and summed once per
   call; rewards are summed every step.  This forces every step's
-  observations to be materialised in the batch-major ``[B, A, D]`` layout,
-  which the ``sum`` protocol lets XLA fuse away.  A call covers one full
+  observations to be materialised in the batch-major ``[B, A, D]`` layout
+  (a transpose of the whole observation on CPU).  A call covers one full
 episode; the state is carried from call to call (so each timed call really
 crosses an episode boundary and exercises the auto-reset).  Compile time is
 measured separately (lower + compile) and excluded from the rates.

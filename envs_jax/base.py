@@ -221,32 +221,33 @@ class TimeLimit:
     def _step_batched(self, key, state, actions, params):
         """The vmap rule: one batch-last step, the reset only when some episode ended.
 
-        ``next_obs`` is moved to the batch-major layout once; the observation
-        returned equals it except where an episode was restarted.  With
-        synchronised rollouts the reset runs once per episode, not every step.
+        Everything, the reset and its selection included, runs in the
+        batch-last layout; only the final outputs are moved to the
+        batch-major one, so XLA materialises that layout only for consumers
+        that need it (a full reduction, or a matmul contracting the feature
+        axis, can read the batch-last array directly).  With synchronised
+        rollouts the reset runs once per episode, not every step.
         """
         keys = per_env(jax.random.split, 1)(key)
         key_step, key_reset = keys[0], keys[1]
         next_obs, env_state, reward, done, info = self.env._step_impl(
             key_step, state.env_state, actions, params, nb=1)
         episode_return = state.episode_return + reward
-        truncated = env_state.t >= params.max_steps  # [B]
-        out = (next_obs, env_state, reward, done, info, episode_return)
+        truncated = env_state.t >= params.max_steps  # [B]; broadcasts against any [..., B]
         if getattr(self.env, "materialise_outputs", False):
-            out = jax.lax.optimization_barrier(out)
-        next_obs, env_state, reward, done, info, episode_return = to_front(out)
+            next_obs = jax.lax.optimization_barrier(next_obs)
 
         def restart(_):
-            reset_obs, reset_state = to_front(self.env._reset_impl(key_reset, params, nb=1))
+            reset_obs, reset_state = self.env._reset_impl(key_reset, params, nb=1)
 
             def pick(r, s):
-                return jnp.where(truncated.reshape(truncated.shape + (1,) * (s.ndim - 1)), r, s)
+                return jnp.where(truncated, r, s)
 
             return pick(reset_obs, next_obs), jax.tree.map(pick, reset_state, env_state)
 
         obs, env_state = jax.lax.cond(jnp.any(truncated), restart, lambda _: (next_obs, env_state), None)
-        return self._finish(obs, env_state, reward, done, info, next_obs, truncated, episode_return,
-                            reset_mask=truncated[:, None])
+        return to_front(self._finish(obs, env_state, reward, done, info, next_obs, truncated, episode_return,
+                                     reset_mask=truncated))
 
     @staticmethod
     def _finish(obs, env_state, reward, done, info, next_obs, truncated, episode_return, reset_mask):

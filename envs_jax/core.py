@@ -246,6 +246,10 @@ def contact_force(
     ``f_ij = contact_force * (p_i - p_j) / dist * pen``.  Only entities listed
     in ``collide_idx`` (default: those that collide) take part, which keeps the
     pairwise table small when most entities are ghosts.
+
+    As in the reference, every interacting pair ``i < j`` is computed once
+    (``f_ji = -f_ij``, exactly: the distance is symmetric) and each entity
+    adds its pairs' forces in the order of the other entity's index.
     """
     if collide_idx is None:
         collide_idx = np.nonzero(table.collide)[0]
@@ -263,21 +267,34 @@ def contact_force(
         accel=table.accel[collide_idx],
         max_speed=table.max_speed[collide_idx],
     )
-    gain = _contact_pairs(sub)
-    if not gain.any():
+    gain = _contact_pairs(sub)  # [n, n]: on i from j
+    n = len(collide_idx)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if gain[i, j] or gain[j, i]]
+    if not pairs:
         return out
-    everyone = np.array_equal(collide_idx, np.arange(table.n))
-    pos = p_pos if everyone else p_pos[collide_idx]
-    delta, dist = pairwise_offsets(pos)
-    min_dist = trail(sub.size[:, None] + sub.size[None, :], nb)
+    pos = p_pos[collide_idx] if not np.array_equal(collide_idx, np.arange(table.n)) else p_pos
+    first = jnp.stack([pos[i] for i, _ in pairs])  # [P, 2, *b]
+    second = jnp.stack([pos[j] for _, j in pairs])
+    delta = first - second
+    dist = norm(delta, axis=1)  # [P, *b]
+    min_dist = trail(np.array([sub.size[i] + sub.size[j] for i, j in pairs]), nb)
     k = params.contact_margin
-    # Self pairs have dist 0: give them a harmless distance, their gain is 0.
-    eye = trail(np.eye(len(collide_idx), dtype=bool), nb)
-    safe_dist = jnp.where(eye, jnp.ones_like(dist), dist)
-    pen = jnp.logaddexp(0.0, -(safe_dist - jnp.asarray(min_dist, dtype)) / k) * k
-    f = params.contact_force * delta / safe_dist[:, :, None] * pen[:, :, None]
-    force = sum_axis(jnp.asarray(trail(gain, nb)[:, :, None], dtype) * f, axis=1)
-    return force if everyone else out.at[collide_idx].set(force)
+    pen = jnp.logaddexp(0.0, -(dist - jnp.asarray(min_dist, dtype)) / k) * k
+    f = params.contact_force * delta / dist[:, None] * pen[:, None]  # on the first of each pair
+    rows = []
+    for e in range(n):
+        total = None
+        for p_idx, (i, j) in enumerate(pairs):  # pairs are in (i, j) order: others ascend
+            if e == i and gain[i, j]:
+                term = f[p_idx] if gain[i, j] == 1.0 else f[p_idx] * jnp.asarray(gain[i, j], dtype)
+            elif e == j and gain[j, i]:
+                term = -f[p_idx] if gain[j, i] == 1.0 else f[p_idx] * jnp.asarray(-gain[j, i], dtype)
+            else:
+                continue
+            total = term if total is None else total + term
+        rows.append(jnp.zeros_like(pos[e]) if total is None else total)
+    force = jnp.stack(rows)
+    return force if pos is p_pos else out.at[collide_idx].set(force)
 
 
 def integrate(

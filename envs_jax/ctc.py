@@ -132,10 +132,13 @@ class CooperativeTreasureCollection(ParticleEnv):
 
     def _respawn_draws(self, key: jax.Array):
         """Fresh position and colour of every treasure (used where one respawns)."""
-        bits = jax.random.bits(key, (self.n_treasures, 3), jnp.uint32)
-        pos = core.uniform_from_bits(bits[:, :2], -TREASURE_BOUND, TREASURE_BOUND)
-        # The colour from the top bits: bias below 2**-30 for a handful of colours.
-        colour = (jax.lax.shift_right_logical(bits[:, 2], np.uint32(2)) % np.uint32(self.n_colours))
+        # Two words per treasure: the coordinates take the top 23 bits of each
+        # (core.uniform_from_bits), the colour the 18 low bits left over (bias
+        # below 2**-18 relative for a handful of colours).
+        bits = jax.random.bits(key, (self.n_treasures, 2), jnp.uint32)
+        pos = core.uniform_from_bits(bits, -TREASURE_BOUND, TREASURE_BOUND)
+        low = bits & np.uint32(0x1FF)
+        colour = ((low[:, 0] << np.uint32(9)) | low[:, 1]) % np.uint32(self.n_colours)
         return pos, colour.astype(jnp.int32)
 
     def _reset_impl(self, key: jax.Array, params: core.WorldParams, nb: int):

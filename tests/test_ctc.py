@@ -383,3 +383,26 @@ def test_first_collector_by_index_wins_a_shared_treasure(env):
     np.testing.assert_array_equal(s.holding, [-1, -1, 1, -1, 0, -1, -1, -1])
     np.testing.assert_array_equal(s.treasure_alive, [True, True, True, False, True, False])
     np.testing.assert_array_equal(s.p_pos[[T0 + 3, T0 + 5]], [[-999.0, -999.0]] * 2)
+
+
+@pytest.mark.parametrize("n_agents", [8, 12])
+def test_respawn_draws_are_uniform(n_agents):
+    """Colours uniform over the deposits, positions uniform in the bound, the two independent."""
+    env = envs_jax.make("ctc", n_agents=n_agents)
+    keys = jax.random.split(jax.random.PRNGKey(3), 4000)
+    pos, colour = jax.vmap(env._respawn_draws)(keys)
+    chex.assert_shape(pos, (4000, env.n_treasures, 2))
+    chex.assert_shape(colour, (4000, env.n_treasures))
+    pos, colour = np.asarray(pos).reshape(-1, 2), np.asarray(colour).ravel()
+    n = colour.size
+    assert pos.min() >= -0.95 and pos.max() < 0.95
+    np.testing.assert_allclose(pos.mean(axis=0), 0.0, atol=0.02)
+    np.testing.assert_allclose(pos.std(axis=0), 1.9 / np.sqrt(12), atol=0.01)
+    assert abs(np.corrcoef(pos[:, 0], pos[:, 1])[0, 1]) < 0.02
+    counts = np.bincount(colour, minlength=env.n_colours)
+    assert counts.size == env.n_colours  # nothing out of range
+    expected = n / env.n_colours
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < 20.0, counts  # chi-square with <= 2 degrees of freedom: p < 5e-5
+    for c in range(env.n_colours):  # the coordinates do not depend on the colour
+        np.testing.assert_allclose(pos[colour == c].mean(axis=0), 0.0, atol=0.03)
