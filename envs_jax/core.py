@@ -406,6 +406,19 @@ def distance_ranks(dist: jax.Array) -> jax.Array:
     return jnp.sum(before.astype(jnp.int32), axis=2)
 
 
+def rank_owner(ranks: jax.Array, n_keep: int) -> jax.Array:
+    """Which entity of every row holds ranks ``0..n_keep-1``: ``[N, n_keep, *b]`` int32.
+
+    ``ranks`` is ``[N, K, *b]`` from :func:`distance_ranks` (a permutation of
+    ``0..K-1`` in every row).  Computed as a real reduce, so XLA materialises
+    it once instead of fusing (and redoing) it in every selection.
+    """
+    nb = ranks.ndim - 2
+    slots = trail(np.arange(n_keep), nb)  # [R, 1...]
+    entity = trail(np.arange(ranks.shape[1]), nb + 1)  # [K, 1, 1...]
+    return jnp.sum(jnp.where(ranks[:, :, None] == slots, entity, 0), axis=1)
+
+
 def gather_by_rank(ranks: jax.Array, feats: jax.Array, n_keep: int) -> jax.Array:
     """The features of the ``n_keep`` nearest entities of every row, nearest first.
 
@@ -416,10 +429,8 @@ def gather_by_rank(ranks: jax.Array, feats: jax.Array, n_keep: int) -> jax.Array
       ``[N, n_keep, F, *b]``: row ``r`` holds the features of the entity of rank
       ``r`` (exact copies, selected, not multiplied).
     """
-    nb = ranks.ndim - 2
-    slots = trail(np.arange(n_keep), nb)  # [R, 1...]
+    owner = rank_owner(ranks, n_keep)[:, :, None]  # [N, R, 1, *b]
     out = jnp.zeros(feats.shape[:1] + (n_keep,) + feats.shape[2:], feats.dtype)
-    for k in range(ranks.shape[1]):  # unrolled over the K entities of the row
-        hit = ranks[:, k][:, None] == slots  # [N, R, *b]
-        out = jnp.where(hit[:, :, None], feats[:, k][:, None], out)
+    for j in range(ranks.shape[1]):  # unrolled over the K entities of the row
+        out = jnp.where(owner == j, feats[:, j][:, None], out)
     return out

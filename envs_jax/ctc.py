@@ -197,19 +197,27 @@ class CooperativeTreasureCollection(ParticleEnv):
             jnp.concatenate([jnp.zeros_like(held), held], axis=1),
             jnp.broadcast_to(jnp.asarray(core.trail(deposit_code, nb), dtype), (d, 2 * nc) + batch),
         ], axis=0)
-        # Features of every other agent j as seen by i, [A, A-1, F] (j != i, index order).
-        per_j = jnp.concatenate([va, encoding], axis=1)
-        per_pair = jnp.concatenate(
-            [geo["rel_agents"], jnp.broadcast_to(per_j[None], (a,) + per_j.shape)], axis=2)
+        # Every other agent j as seen by i: offset p_j - p_i, velocity and
+        # encoding.  The rank owners are turned into agent indices and the rows
+        # of j selected from the [A, F] table (no [A, A, F] table is built); the
+        # offset is formed after the selection, the same subtraction as before.
+        n_o, n_t = self.n_visible_agents, self.n_visible_treasures
+
+        def origin(width):  # [A, 1, width]: p_i on the position features, 0 elsewhere (x - 0 == x)
+            return jnp.concatenate([pa, jnp.zeros((a, width - 2) + batch, dtype)], axis=1)[:, None]
+
         ranks = core.distance_ranks(core.off_diagonal(geo["dist_agents"]))
-        seen_o = core.gather_by_rank(ranks, core.off_diagonal(per_pair), self.n_visible_agents)
-        seen_o = seen_o.reshape((a, -1) + batch)
+        owner = core.rank_owner(ranks, n_o)  # [A, R] among the others, index order
+        owner = owner + (owner >= core.trail(np.arange(a), nb + 1)).astype(owner.dtype)  # agent index
+        table = jnp.concatenate([pa, va, encoding], axis=1)  # [A, 4 + 2 nc]
+        seen_o = core.take_rows(table, owner.reshape((a * n_o,) + batch)).reshape((a, n_o) + table.shape[1:])
+        seen_o = (seen_o - origin(table.shape[1])).reshape((a, -1) + batch)
 
         colour = core.one_hot(state.treasure_colour, nc, dtype)  # [T, nc]
-        feats_t = jnp.concatenate(
-            [geo["rel_treasures"], jnp.broadcast_to(colour[None], (a,) + colour.shape)], axis=2)
-        ranks_t = core.distance_ranks(geo["dist_treasures"])
-        seen_t = core.gather_by_rank(ranks_t, feats_t, self.n_visible_treasures).reshape((a, -1) + batch)
+        owner_t = core.rank_owner(core.distance_ranks(geo["dist_treasures"]), n_t)  # [A, R_t]
+        table_t = jnp.concatenate([state.p_pos[a:], colour], axis=1)  # [T, 2 + nc]
+        seen_t = core.take_rows(table_t, owner_t.reshape((a * n_t,) + batch)).reshape((a, n_t) + table_t.shape[1:])
+        seen_t = (seen_t - origin(table_t.shape[1])).reshape((a, -1) + batch)
 
         collector_obs = jnp.concatenate([pa[:c], va[:c], held, seen_o[:c], seen_t[:c]], axis=1)
         deposit_obs = jnp.concatenate([pa[c:], va[c:], seen_o[c:], seen_t[c:]], axis=1)

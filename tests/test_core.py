@@ -112,6 +112,16 @@ def test_distance_ranks_nearest_first_ties_by_index():
     np.testing.assert_array_equal(got[1, :, 0], [10, 11, 12])
 
 
+def test_rank_owner_is_the_stable_nearest_first_order():
+    # [N, K, *b] with ties (quantised distances): owner[n, r] is the entity of rank r.
+    d = jnp.round(jax.random.uniform(jax.random.PRNGKey(5), (4, 6, 9)) * 4) / 4
+    owner = core.rank_owner(core.distance_ranks(d), 5)
+    chex.assert_shape(owner, (4, 5, 9))
+    chex.assert_type(owner, jnp.int32)
+    order = np.argsort(np.asarray(d), axis=1, kind="stable")[:, :5]  # nearest first, ties by index
+    np.testing.assert_array_equal(owner, order)
+
+
 def test_ranking_with_a_trailing_batch_axis_matches_each_batch_element():
     # The batch-last layout of the vmap rule: [N, K, *b].
     d = jax.random.uniform(jax.random.PRNGKey(3), (3, 5, 7))
