@@ -139,11 +139,12 @@ class ParticleEnv:
 
     name: str = ""
     default_max_steps: int = 25
-    # Performance knob of the batched (vmap) path, no effect on values: when
-    # True the batch-last outputs are materialised before they are moved to
-    # the batch-major layout.  That pays for expensive observations (CTC),
-    # whose computation XLA would otherwise fuse into, and redo inside, a
-    # transposed-order consumer; cheap ones (CN, RT) are faster fused.
+    # Performance knob of TimeLimit's batched (vmap) path, no effect on
+    # values: when True the batch-last observation goes through an
+    # optimization_barrier before the reset selection and the move to the
+    # batch-major layout.  That pays for expensive observations (CTC: 1.2x at
+    # batch 8192), whose computation XLA would otherwise fuse into its
+    # consumers; cheap ones (CN: 1.6x slower with it, RT) are faster fused.
     materialise_outputs: bool = False
 
     @property

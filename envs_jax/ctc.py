@@ -65,7 +65,7 @@ class CooperativeTreasureCollection(ParticleEnv):
     treasure_size: float = 0.025
     name = "ctc"
     default_max_steps = 100
-    materialise_outputs = True  # see ParticleEnv: 2.3x faster at batch 8192
+    materialise_outputs = True  # see ParticleEnv: 1.2x faster at batch 8192
 
     def __post_init__(self):
         check_count("n_collectors", self.n_collectors)
