@@ -7,7 +7,7 @@ size, ``U`` actions, ``H`` heads.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -25,7 +25,7 @@ import numpy as np
 
 from maac_jax.checkpoint import Checkpointer, CheckpointError
 from maac_jax.config import MAACConfig
-from maac_jax.train import Trainer, make_train, seed_keys
+from maac_jax.train import make_train, seed_keys
 
 
 @dataclasses.dataclass(frozen=True)
