@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.extend.random  # noqa: F401  (jax.extend.random.threefry_2x32)
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -357,6 +358,26 @@ def uniform(key: jax.Array, shape, low: float, high: float, dtype=None) -> jax.A
     """Uniform samples in ``[low, high)`` in the default float dtype."""
     dtype = dtype or jnp.zeros(()).dtype
     return jax.random.uniform(key, shape, dtype=dtype, minval=low, maxval=high)
+
+
+def random_words(key: jax.Array, n: int) -> jax.Array:
+    """``n`` random ``uint32`` words from one key.
+
+    For a threefry key (raw ``uint32[2]`` or typed) these are the Threefry-2x32
+    hash of the counters ``0..n-1``, two words per block: the construction of
+    ``jax.random.bits`` without ``jax_threefry_partitionable``, at half the
+    cost of the partitionable one (one block per word).  Other key types go
+    through ``jax.random.bits``.
+    """
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if "threefry" not in str(jax.random.key_impl(key)):
+            return jax.random.bits(key, (n,), jnp.uint32)
+        data = jax.random.key_data(key)
+    elif key.shape == (2,) and key.dtype == jnp.uint32:
+        data = key
+    else:
+        return jax.random.bits(key, (n,), jnp.uint32)
+    return jax.extend.random.threefry_2x32((data[0], data[1]), jnp.arange(n, dtype=jnp.uint32))
 
 
 def uniform_from_bits(bits: jax.Array, low: float, high: float, dtype=None) -> jax.Array:

@@ -135,7 +135,7 @@ class CooperativeTreasureCollection(ParticleEnv):
         # Two words per treasure: the coordinates take the top 23 bits of each
         # (core.uniform_from_bits), the colour the 18 low bits left over (bias
         # below 2**-18 relative for a handful of colours).
-        bits = jax.random.bits(key, (self.n_treasures, 2), jnp.uint32)
+        bits = core.random_words(key, 2 * self.n_treasures).reshape(self.n_treasures, 2)
         pos = core.uniform_from_bits(bits, -TREASURE_BOUND, TREASURE_BOUND)
         low = bits & np.uint32(0x1FF)
         colour = ((low[:, 0] << np.uint32(9)) | low[:, 1]) % np.uint32(self.n_colours)

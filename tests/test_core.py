@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import chex
 import jax
+import jax.extend.random
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -333,3 +334,19 @@ def test_off_diagonal_drops_each_rows_own_entry_in_order():
     chex.assert_shape(got, (4, 3, 2))
     want = np.stack([np.delete(np.asarray(x)[i], i, axis=0) for i in range(4)])
     np.testing.assert_array_equal(got, want)
+
+
+def test_random_words_is_the_threefry_hash_of_the_counters():
+    raw = jax.random.PRNGKey(7)
+    words = core.random_words(raw, 12)
+    chex.assert_shape(words, (12,))
+    chex.assert_type(words, jnp.uint32)
+    expect = jax.extend.random.threefry_2x32((raw[0], raw[1]), jnp.arange(12, dtype=jnp.uint32))
+    np.testing.assert_array_equal(words, expect)
+    np.testing.assert_array_equal(core.random_words(jax.random.key(7), 12), words)  # typed key, same impl
+    assert not np.array_equal(core.random_words(jax.random.PRNGKey(8), 12), words)
+    rbg = jax.random.key(7, impl="rbg")  # another implementation: jax.random.bits
+    np.testing.assert_array_equal(core.random_words(rbg, 5), jax.random.bits(rbg, (5,), jnp.uint32))
+    many = np.asarray(jax.vmap(lambda k: core.random_words(k, 4))(jax.random.split(raw, 5000))) / 2.0**32
+    assert abs(many.mean() - 0.5) < 0.01 and abs(many.std() - np.sqrt(1 / 12)) < 0.01
+    assert abs(np.corrcoef(many[:, 0], many[:, 1])[0, 1]) < 0.03
