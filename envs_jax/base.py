@@ -225,8 +225,8 @@ class TimeLimit:
         Everything, the reset and its selection included, runs in the
         batch-last layout; only the final outputs are moved to the
         batch-major one, so XLA materialises that layout only for consumers
-        that need it (a full reduction, or a matmul contracting the feature
-        axis, can read the batch-last array directly).  With synchronised
+        that need it (a full reduction, for instance, reads the batch-last
+        array directly).  With synchronised
         rollouts the reset runs once per episode, not every step.
         """
         keys = per_env(jax.random.split, 1)(key)
