@@ -226,8 +226,8 @@ class TimeLimit:
         batch-last layout; only the final outputs are moved to the
         batch-major one, so XLA materialises that layout only for consumers
         that need it (a full reduction, for instance, reads the batch-last
-        array directly).  With synchronised
-        rollouts the reset runs once per episode, not every step.
+        array directly).  With synchronised rollouts the reset runs once per
+        episode, not every step.
         """
         keys = per_env(jax.random.split, 1)(key)
         key_step, key_reset = keys[0], keys[1]

@@ -273,7 +273,8 @@ def contact_force(
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if gain[i, j] or gain[j, i]]
     if not pairs:
         return out
-    pos = p_pos[collide_idx] if not np.array_equal(collide_idx, np.arange(table.n)) else p_pos
+    everyone = np.array_equal(collide_idx, np.arange(table.n))
+    pos = p_pos if everyone else p_pos[collide_idx]
     first = jnp.stack([pos[i] for i, _ in pairs])  # [P, 2, *b]
     second = jnp.stack([pos[j] for _, j in pairs])
     delta = first - second
@@ -295,7 +296,7 @@ def contact_force(
             total = term if total is None else total + term
         rows.append(jnp.zeros_like(pos[e]) if total is None else total)
     force = jnp.stack(rows)
-    return force if pos is p_pos else out.at[collide_idx].set(force)
+    return force if everyone else out.at[collide_idx].set(force)
 
 
 def integrate(

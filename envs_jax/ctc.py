@@ -200,24 +200,23 @@ class CooperativeTreasureCollection(ParticleEnv):
         # Every other agent j as seen by i: offset p_j - p_i, velocity and
         # encoding.  The rank owners are turned into agent indices and the rows
         # of j selected from the [A, F] table (no [A, A, F] table is built); the
-        # offset is formed after the selection, the same subtraction as before.
+        # offset is formed after the selection (p_j - p_i, as in the geometry).
         n_o, n_t = self.n_visible_agents, self.n_visible_treasures
 
-        def origin(width):  # [A, 1, width]: p_i on the position features, 0 elsewhere (x - 0 == x)
-            return jnp.concatenate([pa, jnp.zeros((a, width - 2) + batch, dtype)], axis=1)[:, None]
+        def seen(table, owner):  # [K, F, *b], [A, R, *b] -> [A, R * F, *b], offsets from p_i
+            n_keep, width = owner.shape[1], table.shape[1]
+            rows = core.take_rows(table, owner.reshape((a * n_keep,) + batch)).reshape((a, n_keep, width) + batch)
+            origin = jnp.concatenate([pa, jnp.zeros((a, width - 2) + batch, dtype)], axis=1)  # x - 0 == x
+            return (rows - origin[:, None]).reshape((a, -1) + batch)
 
         ranks = core.distance_ranks(core.off_diagonal(geo["dist_agents"]))
         owner = core.rank_owner(ranks, n_o)  # [A, R] among the others, index order
         owner = owner + (owner >= core.trail(np.arange(a), nb + 1)).astype(owner.dtype)  # agent index
-        table = jnp.concatenate([pa, va, encoding], axis=1)  # [A, 4 + 2 nc]
-        seen_o = core.take_rows(table, owner.reshape((a * n_o,) + batch)).reshape((a, n_o) + table.shape[1:])
-        seen_o = (seen_o - origin(table.shape[1])).reshape((a, -1) + batch)
+        seen_o = seen(jnp.concatenate([pa, va, encoding], axis=1), owner)
 
         colour = core.one_hot(state.treasure_colour, nc, dtype)  # [T, nc]
         owner_t = core.rank_owner(core.distance_ranks(geo["dist_treasures"]), n_t)  # [A, R_t]
-        table_t = jnp.concatenate([state.p_pos[a:], colour], axis=1)  # [T, 2 + nc]
-        seen_t = core.take_rows(table_t, owner_t.reshape((a * n_t,) + batch)).reshape((a, n_t) + table_t.shape[1:])
-        seen_t = (seen_t - origin(table_t.shape[1])).reshape((a, -1) + batch)
+        seen_t = seen(jnp.concatenate([state.p_pos[a:], colour], axis=1), owner_t)
 
         collector_obs = jnp.concatenate([pa[:c], va[:c], held, seen_o[:c], seen_t[:c]], axis=1)
         deposit_obs = jnp.concatenate([pa[c:], va[c:], seen_o[c:], seen_t[c:]], axis=1)
