@@ -74,11 +74,13 @@ def to_back(tree, batched, axis_size: int):
     """Inverse of :func:`to_front` for the arguments of a ``vmap`` rule.
 
     Unbatched leaves are broadcast first (scalars too: a state's ``t`` must
-    come out of the step with the batch axis like every other leaf).
+    come out of the step with the batch axis like every other leaf).  They
+    may be literals rather than arrays (values closed over by a scanned body
+    under ``vmap`` arrive that way), hence ``jnp.shape``.
     """
     def move(x, is_batched):
         if not is_batched:
-            x = jnp.broadcast_to(x, (axis_size,) + x.shape)
+            x = jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
         if x.ndim <= 1:
             return x
         b = x.shape[0]

@@ -319,6 +319,36 @@ def test_vmap_rule_nested_unbatched_and_batched_params(name):
     assert not np.allclose(obs[0], obs[1])  # dt really differs per environment
 
 
+@pytest.mark.parametrize("wrap", [False, True])
+def test_vmap_of_a_scanned_episode_with_params_closed_over(wrap):
+    """``vmap(episode)`` with ``lax.scan`` inside (the PureJaxRL pattern): inside the
+    batched scan body the closed-over params reach the vmap rule as literals."""
+    env = envs_jax.make("rover_tower")
+    env = TimeLimit(env) if wrap else env
+    p = env.default_params.replace(max_steps=3)
+    n = env.n_agents
+
+    def episode(key):
+        k0, k1 = jax.random.split(key)
+        _, s = env.reset(k0, p)
+
+        def body(s, k):
+            ka, ks = jax.random.split(k)
+            obs, s, r, *_ = env.step(ks, s, jax.random.randint(ka, (n,), 0, 5), p)
+            return s, (obs, r)
+
+        return jax.lax.scan(body, s, jax.random.split(k1, 4))[1]  # crosses an episode end when wrapped
+
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
+    obs, rew = jax.jit(jax.vmap(episode))(keys)
+    chex.assert_shape(obs, (3, 4, n, env.max_obs_dim))
+    one = jax.jit(episode)
+    for i in range(3):
+        o, r = one(keys[i])
+        np.testing.assert_allclose(obs[i], o, atol=1e-6)
+        np.testing.assert_allclose(rew[i], r, atol=1e-6)
+
+
 @pytest.mark.parametrize("name", ["ctc", "rover_tower", "coop_nav"])
 def test_same_key_same_trajectory_different_keys_different_resets(jitted, name):
     J = jitted(name)
