@@ -7,6 +7,13 @@ mean over agents) averaged over windows of episodes, and checks that the
 window 2,401-2,880 averages at least ``--threshold`` (10) over the seeds.
 The original implementation scored 10.6 and 12.1 on that window (about -6
 over episodes 481-960 and 6-8 over 1,921-2,400); a random policy about -11.
+
+Seed noise is large against the threshold.  Measured on a 2-core CPU box with
+the original code (14 seeds) and this one (17 seeds): 2,401-2,880 means
+9.17 +- 2.80 and 8.91 +- 2.17 (sd over seeds; Welch p = 0.78); the original's
+seeds 0+1 give 8.50 and 38 % of its seed pairs reach 10 (this code's seeds
+0+1: 6.32; 24 % of pairs).  ``tests/test_reference_update.py`` checks the
+update itself against the original code.
 """
 from __future__ import annotations
 

@@ -4,6 +4,8 @@ Rover-Tower with the reference schedule and defaults, 2,880 episodes, 2 seeds
 in one vmapped program: the mean episode reward over episodes 2,401-2,880
 must average at least 10 over the seeds (the original implementation: 10.6
 and 12.1; a random policy: about -11).  About 15-25 minutes on 2 CPU cores.
+A pass is not guaranteed even for the original code: see the seed statistics
+in ``experiments/learning_check.py``.
 """
 import numpy as np
 import pytest
