@@ -111,76 +111,68 @@ def _t(torch, x):
     return torch.tensor(np.ascontiguousarray(x), dtype=torch.float32)
 
 
-def _load(torch, model, st, dims):
-    """Our parameters (agent-stacked, padded) into the reference's per-agent modules."""
+def _correspondence(model, dims):
+    """Every reference tensor with its place in our flat weights (see :func:`_our_weights`).
+
+    Entries ``(name, index, rows, tensor)``: ``ours[name][index][rows]`` is
+    ``tensor.T`` for a weight matrix and ``tensor`` itself otherwise; ``rows``
+    picks the real (unpadded) input rows.  The one table serves both
+    directions, loading our weights into the reference and reading its
+    weights back.
+    """
     width, n_act = max(dims), 5
-    pol, cr = st.policy_params, st.critic_params
-    with torch.no_grad():
-        for a, ag in enumerate(model.agents):
-            for net in (ag.policy, ag.target_policy):
-                net.fc1.weight.copy_(_t(torch, pol["fc1"]["kernel"][a, :dims[a]].T))
-                for name in ("fc1", "fc2", "fc3"):
-                    if name != "fc1":
-                        getattr(net, name).weight.copy_(_t(torch, pol[name]["kernel"][a].T))
-                    getattr(net, name).bias.copy_(_t(torch, pol[name]["bias"][a]))
-        for net in (model.critic, model.target_critic):
-            for a in range(len(dims)):
-                k = cr["sa_encoder"]["kernel"][a]
-                net.critic_encoders[a].enc_fc1.weight.copy_(_t(torch, np.concatenate([k[:dims[a]], k[width:width + n_act]]).T))
-                net.critic_encoders[a].enc_fc1.bias.copy_(_t(torch, cr["sa_encoder"]["bias"][a]))
-                net.state_encoders[a].s_enc_fc1.weight.copy_(_t(torch, cr["state_encoder"]["kernel"][a, :dims[a]].T))
-                net.state_encoders[a].s_enc_fc1.bias.copy_(_t(torch, cr["state_encoder"]["bias"][a]))
-                for ours_name, ref_name in (("head_fc1", "critic_fc1"), ("head_fc2", "critic_fc2")):
-                    layer = getattr(net.critics[a], ref_name)
-                    layer.weight.copy_(_t(torch, cr[ours_name]["kernel"][a].T))
-                    layer.bias.copy_(_t(torch, cr[ours_name]["bias"][a]))
-            for h in range(len(net.key_extractors)):
-                net.key_extractors[h].weight.copy_(_t(torch, cr["key"][h].T))
-                net.selector_extractors[h].weight.copy_(_t(torch, cr["selector"][h].T))
-                net.value_extractors[h][0].weight.copy_(_t(torch, cr["value"][h].T))
-                net.value_extractors[h][0].bias.copy_(_t(torch, cr["value_bias"][h]))
-
-
-def _reference_weights(model, dims):
-    """The reference model's weights in our stacked layout (padding rows zero), as a flat dict."""
-    width, n_act, n = max(dims), 5, len(dims)
-    out = {}
-
-    def stack(rows):
-        return np.stack([r.detach().numpy() for r in rows])
-
+    every = slice(None)
+    out = []
     for prefix, nets in (("policy", [ag.policy for ag in model.agents]),
                          ("target_policy", [ag.target_policy for ag in model.agents])):
-        fc1 = np.zeros((n, width, nets[0].fc1.weight.shape[0]), np.float32)
         for a, net in enumerate(nets):
-            fc1[a, :dims[a]] = net.fc1.weight.detach().numpy().T
-        out[f"{prefix}/fc1/kernel"] = fc1
-        for name in ("fc2", "fc3"):
-            out[f"{prefix}/{name}/kernel"] = stack([getattr(net, name).weight.T for net in nets])
-        for name in ("fc1", "fc2", "fc3"):
-            out[f"{prefix}/{name}/bias"] = stack([getattr(net, name).bias for net in nets])
-    out["policy_stats/mean"] = np.zeros((n, width), np.float32)
-    out["policy_stats/var"] = np.ones((n, width), np.float32)
+            for name in ("fc1", "fc2", "fc3"):
+                layer = getattr(net, name)
+                out.append((f"{prefix}/{name}/kernel", a, slice(dims[a]) if name == "fc1" else every, layer.weight))
+                out.append((f"{prefix}/{name}/bias", a, every, layer.bias))
     for a, ag in enumerate(model.agents):
-        out["policy_stats/mean"][a, :dims[a]] = ag.policy.in_fn.running_mean.numpy()
-        out["policy_stats/var"][a, :dims[a]] = ag.policy.in_fn.running_var.numpy()
+        out.append(("policy_stats/mean", a, slice(dims[a]), ag.policy.in_fn.running_mean))
+        out.append(("policy_stats/var", a, slice(dims[a]), ag.policy.in_fn.running_var))
     for prefix, net in (("critic", model.critic), ("target_critic", model.target_critic)):
-        sa = np.zeros((n, width + n_act, net.critic_encoders[0].enc_fc1.weight.shape[0]), np.float32)
-        st = np.zeros((n, width, sa.shape[2]), np.float32)
-        for a in range(n):
-            w = net.critic_encoders[a].enc_fc1.weight.detach().numpy().T
-            sa[a, :dims[a]], sa[a, width:] = w[:dims[a]], w[dims[a]:]
-            st[a, :dims[a]] = net.state_encoders[a].s_enc_fc1.weight.detach().numpy().T
-        out[f"{prefix}/sa_encoder/kernel"], out[f"{prefix}/state_encoder/kernel"] = sa, st
-        out[f"{prefix}/sa_encoder/bias"] = stack([e.enc_fc1.bias for e in net.critic_encoders])
-        out[f"{prefix}/state_encoder/bias"] = stack([e.s_enc_fc1.bias for e in net.state_encoders])
-        for ours_name, ref_name in (("head_fc1", "critic_fc1"), ("head_fc2", "critic_fc2")):
-            out[f"{prefix}/{ours_name}/kernel"] = stack([getattr(c, ref_name).weight.T for c in net.critics])
-            out[f"{prefix}/{ours_name}/bias"] = stack([getattr(c, ref_name).bias for c in net.critics])
-        out[f"{prefix}/key"] = stack([k.weight.T for k in net.key_extractors])
-        out[f"{prefix}/selector"] = stack([s.weight.T for s in net.selector_extractors])
-        out[f"{prefix}/value"] = stack([v[0].weight.T for v in net.value_extractors])
-        out[f"{prefix}/value_bias"] = stack([v[0].bias for v in net.value_extractors])
+        for a in range(len(dims)):
+            obs_and_action = np.r_[0:dims[a], width:width + n_act]
+            out.append((f"{prefix}/sa_encoder/kernel", a, obs_and_action, net.critic_encoders[a].enc_fc1.weight))
+            out.append((f"{prefix}/sa_encoder/bias", a, every, net.critic_encoders[a].enc_fc1.bias))
+            out.append((f"{prefix}/state_encoder/kernel", a, slice(dims[a]), net.state_encoders[a].s_enc_fc1.weight))
+            out.append((f"{prefix}/state_encoder/bias", a, every, net.state_encoders[a].s_enc_fc1.bias))
+            for ours_name, ref_name in (("head_fc1", "critic_fc1"), ("head_fc2", "critic_fc2")):
+                layer = getattr(net.critics[a], ref_name)
+                out.append((f"{prefix}/{ours_name}/kernel", a, every, layer.weight))
+                out.append((f"{prefix}/{ours_name}/bias", a, every, layer.bias))
+        for h in range(len(net.key_extractors)):
+            out.append((f"{prefix}/key", h, every, net.key_extractors[h].weight))
+            out.append((f"{prefix}/selector", h, every, net.selector_extractors[h].weight))
+            out.append((f"{prefix}/value", h, every, net.value_extractors[h][0].weight))
+            out.append((f"{prefix}/value_bias", h, every, net.value_extractors[h][0].bias))
+    return out
+
+
+def _matrix(tensor):
+    return tensor.ndim == 2
+
+
+def _load(torch, model, st, dims):
+    """Our parameters (agent-stacked, padded) into the reference's per-agent modules."""
+    ours = _our_weights(st)
+    with torch.no_grad():
+        for name, index, rows, tensor in _correspondence(model, dims):
+            x = ours[name][index][rows]
+            tensor.copy_(_t(torch, x.T if _matrix(tensor) else x))
+
+
+def _reference_weights(model, dims, like):
+    """The reference model's weights in our layout; entries it has no counterpart for
+    (padding) are taken from ``like``, zeros for weights, ``like``'s own values for the
+    batch-norm statistics of padded inputs."""
+    out = {k: (v.copy() if k.startswith("policy_stats") else np.zeros_like(v)) for k, v in like.items()}
+    for name, index, rows, tensor in _correspondence(model, dims):
+        x = tensor.detach().numpy()
+        out[name][index][rows] = x.T if _matrix(tensor) else x
     return out
 
 
@@ -216,8 +208,8 @@ def test_update_iterations_match_the_reference(reference, ours):
                          pol_hidden_dim=128, critic_hidden_dim=128, attend_heads=4)
     _load(torch, model, ours["init"], dims)
     # Same starting point: the reference's view of our initial weights is our initial weights.
-    start_ref, start_ours = _reference_weights(model, dims), _our_weights(ours["init"])
-    assert start_ref.keys() == start_ours.keys()
+    start_ours = _our_weights(ours["init"])
+    start_ref = _reference_weights(model, dims, like=start_ours)
     for name in start_ours:
         np.testing.assert_array_equal(start_ref[name], start_ours[name], err_msg=name)
 
@@ -269,10 +261,8 @@ def test_update_iterations_match_the_reference(reference, ours):
     finally:
         ref_policies.categorical_sample = saved
 
-    final_ref, final_ours = _reference_weights(model, dims), _our_weights(ours["final"])
-    real = np.arange(max(dims))[None, :] < np.asarray(dims)[:, None]  # the reference has no padded columns
-    for name in ("policy_stats/mean", "policy_stats/var"):
-        final_ref[name], final_ours[name] = final_ref[name][real], final_ours[name][real]
+    final_ours = _our_weights(ours["final"])
+    final_ref = _reference_weights(model, dims, like=final_ours)  # padded statistics: ours on both sides
     n_total = n_off = 0
     for name in final_ours:
         diff = np.abs(final_ref[name] - final_ours[name])
