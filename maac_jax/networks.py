@@ -52,7 +52,8 @@ class StackedDense(nn.Module):
 
     Inputs are ``[A, B, in]`` (agent axis first: XLA's batched matmul on CPU
     is several times faster in this layout than with the agent axis in the
-    middle).
+    middle), or a tuple of such parts whose concatenation on the last axis
+    is the input.
 
     Attributes:
       features: output size.
@@ -71,14 +72,20 @@ class StackedDense(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        n_agents, width = x.shape[0], x.shape[-1]
+        parts = x if isinstance(x, tuple) else (x,)  # a tuple: the parts of a concatenated input
+        widths = [p.shape[-1] for p in parts]
+        n_agents, width = parts[0].shape[0], sum(widths)
         fan_in = np.full(n_agents, width) if self.fan_in is None else np.asarray(self.fan_in)
         bound = 1.0 / np.sqrt(fan_in)
         mask = self.in_mask
         if mask is None and self.in_dims is not None:
             mask = input_mask(self.in_dims, width)
         kernel = self.param("kernel", _uniform_init(bound, mask), (n_agents, width, self.features))
-        y = jnp.einsum("abi,aio->abo", x, kernel)
+        if len(parts) == 1:
+            y = jnp.einsum("abi,aio->abo", parts[0], kernel)
+        else:  # one product per part: a gradient wrt one part never forms the others' cotangents
+            ends = np.cumsum(widths)
+            y = sum(jnp.einsum("abi,aio->abo", p, kernel[:, e - w:e]) for p, w, e in zip(parts, widths, ends))
         if self.use_bias:
             bias = self.param("bias", _uniform_init(bound, None), (n_agents, self.features))
             y = y + bias[:, None, :]

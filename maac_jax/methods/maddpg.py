@@ -48,14 +48,27 @@ policies of agents ``j < i`` already updated in this iteration, and every
 training-mode policy forward updates that policy's running batch-norm
 statistics: agent ``i``'s update moves the statistics of every target policy
 it evaluates (all of them for ``maddpg``, its own for ``ddpg``) and, with
-``current``, of every current policy (its own only otherwise).  So an
-iteration is a ``lax.scan`` over the agent index that slices agent ``i``'s
-weights and optimiser state out of the stacked ones (``dynamic_slice``),
-updates them and writes them back.  Cost against a parallel update of all
-agents: the critic work is the same but runs as ``A`` one-agent steps (less
-parallel), and each step evaluates all ``A`` target policies (``maddpg``)
-and all ``A`` current policies (``current``), i.e. ``O(A^2)`` policy forwards
-per iteration instead of ``O(A)``.
+``current``, of every current policy (its own only otherwise).  What really
+depends on the order, and what does not, decides the program's shape:
+
+- agent ``i``'s critic update reads its own critic, the fixed target
+  networks and its minibatch only, so the ``A`` critic updates are one
+  batched update (each agent's gradient clipped and Adam-stepped on its own);
+- the input batch norm is each network's first layer, so the running
+  statistics after the ``A`` moves depend on the minibatches only: a fold of
+  precomputed means and variances in agent order;
+- agent ``i``'s policy loss reads the other agents' *current* policies only
+  with ``current``: then the policy updates are a ``lax.scan`` over the agent
+  index that slices agent ``i``'s weights and optimiser state out of the
+  stacked ones and writes them back; otherwise (``buffer``, ``ddpg``) they are
+  one batched update too.
+
+Each critic's first layer takes its input as two parts (observations,
+actions), which is the same product as on their concatenation, so that the
+policy loss's gradient never forms the observation columns' cotangent.  Cost
+against MAAC: every minibatch still needs all ``A`` target policies
+(``maddpg``) and, with ``current``, all ``A`` current policies, i.e. ``O(A^2)``
+policy forwards per iteration instead of ``O(A)``.
 
 Ties.  The code's ``onehot_from_logits`` marks *every* maximal entry
 (``logits == max``), so a tie gives a vector with several ones; here the
@@ -83,6 +96,7 @@ with replacement (the code's without).
 from __future__ import annotations
 
 import functools
+import itertools
 from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
@@ -92,7 +106,7 @@ import numpy as np
 import optax
 
 from maac_jax.networks import BN_MOMENTUM, StackedDense, batch_norm, input_mask
-from maac_jax.optim import global_norm, soft_update, torch_adam, torch_clip_by_global_norm
+from maac_jax.optim import global_norm, per_agent_norm, soft_update, torch_adam, torch_clip_by_global_norm
 
 DDPG_FIELDS = frozenset({
     "pol_hidden_dim", "critic_hidden_dim", "pi_lr", "q_lr", "tau", "gamma", "policy_reg", "policy_clip",
@@ -121,6 +135,19 @@ class AffineBatchNorm(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool):
+        if isinstance(x, tuple):  # parts of a concatenated input: normalised per feature, so part by part
+            if not train or self.track_running_stats:
+                raise ValueError("an input in parts needs train=True and no running statistics")
+            widths = [p.shape[-1] for p in x]
+            shape = (x[0].shape[0], sum(widths))
+            scale = self.param("scale", nn.initializers.ones, shape)
+            bias = self.param("bias", nn.initializers.zeros, shape)
+            out, lo = [], 0
+            for p, w in zip(x, widths):
+                y = batch_norm(p, jnp.mean(p, axis=1, keepdims=True), jnp.var(p, axis=1, keepdims=True))
+                out.append(y * scale[:, None, lo:lo + w] + bias[:, None, lo:lo + w])
+                lo += w
+            return tuple(out)
         shape = (x.shape[0], x.shape[-1])
         scale = self.param("scale", nn.initializers.ones, shape)
         bias = self.param("bias", nn.initializers.zeros, shape)
@@ -208,36 +235,60 @@ class Networks(NamedTuple):
     centralised: bool
     obs_dims: tuple
 
+    def true_obs(self, obs):
+        """``[..., A, D] -> [..., sum(dims)]``: every agent's true entries, in agent order.
+
+        Static slices of runs of agents with equal sizes (no gather): the code's critic sees
+        true sizes."""
+        lead, n_agents, width = obs.shape[:-2], obs.shape[-2], obs.shape[-1]
+        if all(d == width for d in self.obs_dims):
+            return obs.reshape(lead + (n_agents * width,))
+        pieces, a = [], 0
+        for d, run in itertools.groupby(self.obs_dims):
+            n = len(list(run))
+            pieces.append(obs[..., a:a + n, :d].reshape(lead + (n * d,)))
+            a += n
+        return jnp.concatenate(pieces, axis=-1)
+
     def joint_input(self, obs, onehot):
         """``maddpg``'s critic input ``[B, sum(dims) + A U]``: ``[o_1 .. o_A, a_1 .. a_A]``.
 
         ``obs [B, A, D]`` (padded), ``onehot [B, A, U]``.
         """
-        n_batch, n_agents, width = obs.shape
-        flat = obs.reshape(n_batch, n_agents * width)
-        if any(d != width for d in self.obs_dims):  # drop the padding: the code's critic sees true sizes
-            cols = np.concatenate([a * width + np.arange(d) for a, d in enumerate(self.obs_dims)])
-            flat = flat[:, cols]
-        return jnp.concatenate([flat, onehot.reshape(n_batch, -1)], axis=-1)
+        return jnp.concatenate(self.joint_parts(obs, onehot), axis=-1)
+
+    def joint_parts(self, obs, onehot):
+        """The two parts of :meth:`joint_input`: ``([..., sum(dims)], [..., A U])``."""
+        return self.true_obs(obs), onehot.reshape(onehot.shape[:-2] + (-1,))
+
+    def critic_parts(self, obs, onehot):
+        """Every critic's input as ``(observation part, action part)``, agent-major ``[A, B, .]``.
+
+        The critics apply to the parts as to their concatenation; a gradient wrt the actions then
+        never forms the observation columns' cotangent."""
+        n_agents = obs.shape[1]
+        if self.centralised:
+            return tuple(jnp.broadcast_to(x[None], (n_agents,) + x.shape) for x in self.joint_parts(obs, onehot))
+        return jnp.swapaxes(obs, 0, 1), jnp.swapaxes(onehot, 0, 1)
 
     def critic_inputs(self, obs, onehot):
         """Every critic's input, agent-major ``[A, B, W]``."""
-        n_agents = obs.shape[1]
+        return jnp.concatenate(self.critic_parts(obs, onehot), axis=-1)
+
+    def critic_part(self, obs, onehot, i):
+        """Agent ``i``'s critic input in parts, ``([1, B, .], [1, B, .])`` (``i`` may be traced)."""
         if self.centralised:
-            x = self.joint_input(obs, onehot)
-            return jnp.broadcast_to(x[None], (n_agents,) + x.shape)
-        return jnp.swapaxes(jnp.concatenate([obs, onehot], axis=-1), 0, 1)
+            return tuple(x[None] for x in self.joint_parts(obs, onehot))
+        own = (jax.lax.dynamic_slice_in_dim(obs, i, 1, axis=1), jax.lax.dynamic_slice_in_dim(onehot, i, 1, axis=1))
+        return tuple(jnp.swapaxes(x, 0, 1) for x in own)
 
     def critic_input(self, obs, onehot, i):
         """Agent ``i``'s critic input ``[1, B, W]`` (``i`` may be traced)."""
-        if self.centralised:
-            return self.joint_input(obs, onehot)[None]
-        own = jnp.concatenate([obs, onehot], axis=-1)
-        return jnp.swapaxes(jax.lax.dynamic_slice_in_dim(own, i, 1, axis=1), 0, 1)
+        return jnp.concatenate(self.critic_part(obs, onehot, i), axis=-1)
 
     def q_values(self, critic_params, obs, onehot):
         """``Q_i`` of every agent, ``[B, A]``."""
-        q = self.critic.apply({"params": critic_params}, self.critic_inputs(obs, onehot), train=True)
+        q = self.critic.apply({"params": critic_params}, self.critic_parts(obs, onehot), train=True)
         return jnp.swapaxes(q[..., 0], 0, 1)
 
 
@@ -309,11 +360,11 @@ def make_losses(config, nets: Networks, other_actions: str = "current") -> Losse
 
     def critic_loss(critic_i, target_critic_i, batch, target_onehot, i):
         next_q = nets.one_critic.apply({"params": target_critic_i},
-                                       nets.critic_input(batch.next_obs, target_onehot, i), train=True)[0, :, 0]
+                                       nets.critic_part(batch.next_obs, target_onehot, i), train=True)[0, :, 0]
         reward = jax.lax.dynamic_index_in_dim(batch.reward, i, axis=1, keepdims=False)
         y = jax.lax.stop_gradient(reward + gamma * next_q)
         onehot = jax.nn.one_hot(batch.action, n_actions, dtype=batch.obs.dtype)
-        q = nets.one_critic.apply({"params": critic_i}, nets.critic_input(batch.obs, onehot, i), train=True)[0, :, 0]
+        q = nets.one_critic.apply({"params": critic_i}, nets.critic_part(batch.obs, onehot, i), train=True)[0, :, 0]
         return jnp.mean(jnp.square(q - y)), q
 
     def other_actions_fn(policy_params, policy_stats, batch, i):
@@ -330,7 +381,7 @@ def make_losses(config, nets: Networks, other_actions: str = "current") -> Losse
         action = gumbel_straight_through(logits, gumbel, temperature)
         actions = jax.lax.dynamic_update_slice_in_dim(others, action[:, None, :], i, axis=1)
         q = nets.one_critic.apply({"params": jax.lax.stop_gradient(critic_i)},
-                                  nets.critic_input(obs, actions, i), train=True)[0, :, 0]
+                                  nets.critic_part(obs, actions, i), train=True)[0, :, 0]
         loss = -jnp.mean(q) + reg * jnp.mean(jnp.square(logits))
         return loss, (upd["batch_stats"], logits)
 
@@ -383,54 +434,127 @@ def make_learner(config, env, centralised: bool):
         actions = jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits, axis=-1)
         return actions.reshape(obs.shape[:-1])
 
-    def agent_update(data, tpp, tcp, carry, xs):
-        """Agent ``i``'s critic then policy update on a minibatch of its own (targets fixed)."""
-        i, key = xs
-        pp, ps, popt, cp, copt, tps = carry
-        k_sample, k_gumbel = jax.random.split(key)
-        batch = data.sample(k_sample, config.batch_size)
+    agents = jnp.arange(n_agents)
+    sequential = centralised and rule == "current"  # only then does agent i's policy loss read agents j < i
 
-        target_onehot, tps = losses.target_actions(tpp, tps, batch.next_obs, i)
-        critic_i = take(cp, i)
-        (mse, _), cgrad = jax.value_and_grad(losses.critic_loss, has_aux=True)(
-            critic_i, take(tcp, i), batch, target_onehot, i)
-        critic_norm = global_norm(cgrad)
-        copt_i = take(copt, i)
-        upd, copt_i = critic_tx.update(cgrad, copt_i, critic_i)
-        critic_i = optax.apply_updates(critic_i, upd)
-        cp, copt = put(cp, critic_i, i), put(copt, copt_i, i)
+    def moved_stats(stats, x, own_only: bool):
+        """Running statistics after the iteration's ``A`` training-mode forwards of one set of policies.
 
-        # Each policy's statistics move once in this step: other_actions moves every policy's
-        # ('current'), the policy loss moves agent i's from the same starting point (same input,
-        # so the same result).
-        stats_before = take(ps, i)
-        others, ps = losses.other_actions(pp, ps, batch, i)
-        gumbel = gumbel_noise(k_gumbel, (config.batch_size, n_actions))
-        policy_i = take(pp, i)
-        (ploss, (stats_i, logits)), pgrad = jax.value_and_grad(losses.policy_loss, has_aux=True)(
-            policy_i, stats_before, critic_i, batch.obs, others, gumbel, i)
-        policy_norm = global_norm(pgrad)
-        popt_i = take(popt, i)
-        upd, popt_i = policy_tx.update(pgrad, popt_i, policy_i)
-        pp, popt = put(pp, optax.apply_updates(policy_i, upd), i), put(popt, popt_i, i)
-        ps = put(ps, stats_i, i)
-        out = dict(critic_mse=mse, critic_grad_norm=critic_norm, policy_loss=ploss, policy_grad_norm=policy_norm,
-                   entropy=entropy(logits))
-        return (pp, ps, popt, cp, copt, tps), out
+        Step ``i`` moves every policy's statistics (``own_only``: agent ``i``'s alone) with the
+        statistics of minibatch ``i``'s input ``x[i] [B, A, D]``.  The input batch norm is the
+        network's first layer, so those statistics depend on the minibatch only, not on the
+        weights: the ``A`` moves are a fold over precomputed means and variances, in agent order.
+        """
+        n = x.shape[1]
+        mean, var = jnp.mean(x, axis=1), jnp.var(x, axis=1)  # [A_step, A, D]
+
+        def step(s, xs):
+            i, m, v = xs
+            new = dict(mean=(1 - BN_MOMENTUM) * s["mean"] + BN_MOMENTUM * m,
+                       var=(1 - BN_MOMENTUM) * s["var"] + BN_MOMENTUM * v * (n / max(n - 1, 1)))
+            if own_only:
+                sel = (agents == i)[:, None]
+                new = jax.tree.map(lambda a, b: jnp.where(sel, a, b), new, s)
+            return new, None
+
+        moved, _ = jax.lax.scan(step, stats["input_norm"], (agents, mean, var))
+        return {"input_norm": moved}
 
     def update_iteration(state, data, key):
-        """Every agent's critic and policy update in agent order, then the soft target updates."""
-        carry = (state.policy_params, state.policy_stats, state.policy_opt, state.critic_params, state.critic_opt,
-                 state.target_policy_stats)
-        xs = (jnp.arange(n_agents), jax.random.split(key, n_agents))
-        step = functools.partial(agent_update, data, state.target_policy_params, state.target_critic_params)
-        (pp, ps, popt, cp, copt, tps), out = jax.lax.scan(step, carry, xs)
+        """Every agent's critic and policy update in agent order, then the soft target updates.
+
+        Agent ``i``'s critic update reads only fixed inputs (its minibatch, the target networks, its
+        own critic), so the ``A`` critic updates run as one batched update; so do the policy updates
+        unless agent ``i``'s loss reads the other agents' current policies (``maddpg`` with
+        ``other_actions='current'``), where a ``lax.scan`` over the agent index gives agent ``i``
+        the policies of agents ``j < i`` already updated.  Same numbers as the code's loop.
+        """
+        keys = jax.vmap(jax.random.split)(jax.random.split(key, n_agents))  # agent i: (sample, gumbel)
+        batches = jax.vmap(lambda k: data.sample(k, config.batch_size))(keys[:, 0])  # leaves [A, B, ...]
+        gumbels = jax.vmap(lambda k: gumbel_noise(k, (config.batch_size, n_actions)))(keys[:, 1])
+        pp, ps, cp = state.policy_params, state.policy_stats, state.critic_params
+        diag = lambda x: x[agents, :, agents]  # noqa: E731  [A_mb, B, A, ...] -> [A, B, ...]: agent i on minibatch i
+        buffer_onehot = jax.nn.one_hot(batches.action, n_actions, dtype=batches.obs.dtype)  # [A_mb, B, A, U]
+
+        def parts(obs, onehot):
+            """Each critic's input on its own minibatch, ``([A, B, .], [A, B, .])``, from ``[A_mb, B, A, .]``."""
+            if centralised:
+                return nets.joint_parts(obs, onehot)
+            return diag(obs), diag(onehot)
+
+        def policy_logits(params, stats, obs):  # training mode (the batch's statistics): [B, A, D] -> [B, A, U]
+            return nets.policy.apply({"params": params, "batch_stats": stats}, obs, train=True,
+                                     mutable=["batch_stats"])[0]
+
+        def stacked_policy(params, obs):  # the same, agent-major [A, B, U]
+            return jnp.swapaxes(policy_logits(params, ps, obs), 0, 1)
+
+        # critics: agent i on minibatch i against the (fixed) target policies' greedy actions
+        if centralised:  # every target policy on every minibatch
+            target_onehot = onehot_from_logits(jax.vmap(functools.partial(
+                policy_logits, state.target_policy_params, state.target_policy_stats))(batches.next_obs))
+        else:  # own only: the diagonal
+            own_next = jnp.swapaxes(diag(batches.next_obs), 0, 1)
+            own = onehot_from_logits(jnp.swapaxes(
+                policy_logits(state.target_policy_params, state.target_policy_stats, own_next), 0, 1))
+            target_onehot = jnp.zeros_like(buffer_onehot).at[agents, :, agents].set(own)
+        next_q = nets.critic.apply({"params": state.target_critic_params}, parts(batches.next_obs, target_onehot),
+                                   train=True)[..., 0]
+        y = jax.lax.stop_gradient(diag(batches.reward) + config.gamma * next_q)  # [A, B]
+        x = parts(batches.obs, buffer_onehot)
+
+        def critic_loss(params):
+            mse = jnp.mean(jnp.square(nets.critic.apply({"params": params}, x, train=True)[..., 0] - y), axis=1)
+            return jnp.sum(mse), mse
+
+        (_, mse), cgrad = jax.value_and_grad(critic_loss, has_aux=True)(cp)
+        critic_norm = per_agent_norm(cgrad)
+        upd, copt = jax.vmap(critic_tx.update)(cgrad, state.critic_opt, cp)  # each agent clipped on its own
+        cp = optax.apply_updates(cp, upd)
+
+        if sequential:
+            policy_vg = jax.value_and_grad(losses.policy_loss, has_aux=True)
+
+            def policy_step(carry, xs):
+                pp, popt = carry
+                batch, gumbel, i = xs
+                others, _ = losses.other_actions(pp, ps, batch, i)
+                policy_i = take(pp, i)
+                (ploss, (_, logits)), pgrad = policy_vg(policy_i, take(ps, i), take(cp, i), batch.obs, others,
+                                                        gumbel, i)
+                popt_i = take(popt, i)
+                upd, popt_i = policy_tx.update(pgrad, popt_i, policy_i)
+                pp, popt = put(pp, optax.apply_updates(policy_i, upd), i), put(popt, popt_i, i)
+                return (pp, popt), (ploss, global_norm(pgrad), entropy(logits))
+
+            (pp, popt), (ploss, policy_norm, ent) = jax.lax.scan(
+                policy_step, (pp, state.policy_opt), (batches, gumbels, agents))
+        else:  # agent i's loss reads only its own policy: all agents at once
+            own_obs = jnp.swapaxes(diag(batches.obs), 0, 1)  # [B, A, D]
+            eye = (agents[:, None] == agents[None, :])[:, None, :, None]  # [A_mb, 1, A, 1]
+
+            def policy_loss(params):
+                logits = stacked_policy(params, own_obs)  # [A, B, U]
+                action = gumbel_straight_through(logits, gumbels, config.gumbel_temperature)
+                onehot = jnp.where(eye, action[:, :, None, :], buffer_onehot)
+                q = nets.critic.apply({"params": jax.lax.stop_gradient(cp)}, parts(batches.obs, onehot),
+                                      train=True)[..., 0]
+                loss = -jnp.mean(q, axis=1) + config.policy_reg * jnp.mean(jnp.square(logits), axis=(1, 2))
+                return jnp.sum(loss), (loss, logits)
+
+            (_, (ploss, logits)), pgrad = jax.value_and_grad(policy_loss, has_aux=True)(pp)
+            policy_norm, ent = per_agent_norm(pgrad), jax.vmap(entropy)(logits)
+            upd, popt = jax.vmap(policy_tx.update)(pgrad, state.policy_opt, pp)
+            pp = optax.apply_updates(pp, upd)
+
         state = state.replace(
-            policy_params=pp, policy_stats=ps, policy_opt=popt, critic_params=cp, critic_opt=copt,
-            target_policy_stats=tps,
+            policy_params=pp, policy_opt=popt, critic_params=cp, critic_opt=copt,
+            policy_stats=moved_stats(ps, batches.obs, own_only=not sequential),
+            target_policy_stats=moved_stats(state.target_policy_stats, batches.next_obs, own_only=not centralised),
             target_critic_params=soft_update(state.target_critic_params, cp, config.tau),
             target_policy_params=soft_update(state.target_policy_params, pp, config.tau))
-        metrics = dict(critic_loss=jnp.sum(out.pop("critic_mse")), **out)
+        metrics = dict(critic_loss=jnp.sum(mse), critic_grad_norm=critic_norm, policy_loss=ploss,
+                       policy_grad_norm=policy_norm, entropy=ent)
         return state, metrics
 
     names = ("critic_loss", "critic_grad_norm", "policy_loss", "entropy", "policy_grad_norm")
