@@ -9,15 +9,24 @@ batch 1024:
   critic update, a policy update and a soft target update; for MADDPG/DDPG
   every agent's critic and policy update on its own minibatch, then the
   targets; for COMA the critic steps over the episode batch and one policy
-  step), XLA's flop count of it and the achieved GFLOP/s;
+  step), XLA's flop count of it (``cost_analysis``, which counts a scanned
+  loop's body once: MADDPG's sequential policy updates are undercounted), the
+  achieved GFLOP/s and its fraction of the f32 matmul peak measured at the
+  start (a 2048 x 2048 product);
 - the method's update iterations per 12-episode batch, and seconds per
   12-episode batch of the full loop (rollouts + the update schedule, once the
   buffer holds a batch);
 - the ratio of each to MAAC's, measured in the same process.
 
-The original PyTorch code's numbers stored below (0.24 s per update
-iteration, 13.0 s per 12-episode CTC batch) were measured on another day's
-2-core CPU machine; they are printed for orientation, not divided by.
+Side by side with the original: when PyTorch is installed and
+``MAAC_REFERENCE_DIR`` names a clone of ``shariqiqbal2810/MAAC`` (the
+reference test's setup), the original code's update iteration and 12-episode
+batch are timed in the same process on each task's shapes
+(:mod:`benchmarks.original`; its environment's step is not included) and
+the table prints the speed-up of our MAAC over them.  Otherwise the stored
+numbers of the original (0.24 s per update iteration, 13.0 s per 12-episode
+CTC batch, measured on another day's 2-core CPU machine) are printed for
+orientation, and no ratio is formed from them.
 """
 from __future__ import annotations
 
@@ -140,6 +149,8 @@ def measure(method: str, env: str, iters: int, reps: int, batches: int, n_agents
 
     per_batch = min(_time(run_batches, max(1, reps - 1))) / batches
     return dict(method=method, env=env, params=policy_n + critic_n, iter_s=per_iter, batch_s=per_batch,
+                obs_dims=tuple(int(d) for d in trainer.env.obs_dims), n_actions=int(trainer.env.n_actions[0]),
+                episode_length=config.episode_length,
                 gflop=flops / 1e9, gflops=flops / per_iter / 1e9,
                 iters_per_batch=float(np.asarray(m["updates_in_batch"]).mean()), compile_s=compile_run,
                 policy_params=policy_n, critic_params=critic_n, buffer_bytes=trainer.buffer.nbytes(),
@@ -163,25 +174,47 @@ def main(argv=None) -> None:
     methods = list(METHODS) if args.method == ["all"] else args.method
     if "maac" not in methods:
         methods = ["maac"] + methods  # the in-process baseline of the ratios
+    peak = matmul_peak()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}; "
-          f"f32 matmul peak {matmul_peak():.1f} GFLOP/s (2048^2, this process)")
-    rows = []
+          f"f32 matmul peak {peak:.1f} GFLOP/s (2048^2, this process)")
+    from benchmarks.original import measure_original, reference_dir, why_not
+
+    original_dir = reference_dir()
+    rows, originals = [], {}
     for e in args.env:
         for m in methods:
             rows.append(measure(m, e, args.iters, args.reps, args.batches, args.n_agents))
             r = rows[-1]  # as it comes, so that a long run shows what it has measured
             print(f"measured {e} {m}: {r['iter_s']:.4f} s/iter, {r['batch_s']:.3f} s/batch", flush=True)
+        if original_dir:
+            r = rows[-1]
+            originals[e] = measure_original(original_dir, r["obs_dims"], r["n_actions"], r["episode_length"],
+                                            iters=args.iters, reps=args.reps, batches=args.batches)
+            o = originals[e]
+            print(f"measured {e} original MAAC (torch {o['torch']}, {o['threads']} threads): "
+                  f"{o['iter_s']:.4f} s/iter, {o['batch_s']:.3f} s/batch", flush=True)
     print()
     print(f"{'task':<12} {'method':<13} {'params':>9} {'s/iter':>8} {'x MAAC':>7} {'GFLOP':>7} {'GFLOP/s':>8} "
-          f"{'iter/batch':>10} {'s/batch':>8} {'x MAAC':>7}")
+          f"{'% peak':>6} {'iter/batch':>10} {'s/batch':>8} {'x MAAC':>7}")
     for r in rows:
         base = next(b for b in rows if b["env"] == r["env"] and b["method"] == "maac")
         print(f"{r['env']:<12} {r['method']:<13} {r['params']:>9,} {r['iter_s']:>8.4f} "
               f"{r['iter_s'] / base['iter_s']:>6.2f}x {r['gflop']:>7.2f} {r['gflops']:>8.1f} "
-              f"{r['iters_per_batch']:>10.0f} {r['batch_s']:>8.3f} {r['batch_s'] / base['batch_s']:>6.2f}x")
-    print(f"(stored numbers of the original PyTorch MAAC on CTC-{args.n_agents}, another day's 2-core CPU machine: "
-          f"{REFERENCE_ITER_S} s per update iteration, {REFERENCE_BATCH_S} s per 12-episode batch)")
-
+              f"{100 * r['gflops'] / peak:>5.1f}% {r['iters_per_batch']:>10.0f} {r['batch_s']:>8.3f} "
+              f"{r['batch_s'] / base['batch_s']:>6.2f}x")
+    print()
+    if originals:
+        print("the original PyTorch MAAC, same process (batch: without its environment's step):")
+        print(f"{'task':<12} {'ours s/iter':>11} {'orig s/iter':>11} {'speed-up':>8} "
+              f"{'ours s/batch':>12} {'orig s/batch':>12} {'speed-up':>8}")
+        for e, o in originals.items():
+            r = next(b for b in rows if b["env"] == e and b["method"] == "maac")
+            print(f"{e:<12} {r['iter_s']:>11.4f} {o['iter_s']:>11.4f} {o['iter_s'] / r['iter_s']:>7.2f}x "
+                  f"{r['batch_s']:>12.3f} {o['batch_s']:>12.3f} {o['batch_s'] / r['batch_s']:>7.2f}x")
+    else:
+        print(f"no side-by-side timing of the original ({why_not()}); its numbers stored here come from "
+              f"another day's 2-core CPU machine, not this one, so no ratio is printed: "
+              f"CTC-8 {REFERENCE_ITER_S} s per update iteration, {REFERENCE_BATCH_S} s per 12-episode batch")
 
 if __name__ == "__main__":
     main()

@@ -39,7 +39,9 @@ does not use one keeps its default (a line says so), and an option no
 selected method uses is an error.
 
 ``--plot-only DIR`` redraws ``curves.png`` and ``final.md`` from
-``DIR/curves.csv``.  The run-time estimate printed before training is a
+``DIR/curves.csv``; on a comparison still training (no ``curves.csv`` yet) it
+writes the same outputs for the methods that have finished into
+``DIR/partial/`` and names the others.  The run-time estimate printed before training is a
 stated constant (:data:`REFERENCE_SECONDS_PER_BATCH`) scaled by each
 method's update work; the progress line then shows the measured rate.
 """
@@ -333,8 +335,9 @@ def train_comparison(directory, progress: bool = True, tensorboard: bool | None 
         run.train()
 
 
-def collect_curves(directory):
-    """The comparison's curves from its runs' ``metrics.csv`` (batches up to each run's length)."""
+def collect_curves(directory, labels=None):
+    """The comparison's curves from its runs' ``metrics.csv`` (batches up to each run's length);
+    ``labels`` limits them to those methods."""
     import csv
 
     from experiments._analysis import Curves
@@ -343,6 +346,8 @@ def collect_curves(directory):
     spec = load_comparison(directory)
     rows = []
     for e in spec["entries"]:
+        if labels is not None and e["label"] not in labels:
+            continue
         config = MAACConfig.from_dict(e["config"])
         path = directory / e["run"] / "metrics.csv"
         if not path.exists():
@@ -361,6 +366,27 @@ def write_outputs(directory, window: int | None = None, log=print) -> dict:
     path = collect_curves(directory).write(directory / "curves.csv")
     log(f"curves: {path}")
     return plot_outputs(directory, window, log)
+
+
+def write_partial_outputs(directory, window: int | None = None, log=print) -> dict:
+    """For a comparison still training: the outputs of its finished methods in ``DIR/partial/``
+    (``comparison.json`` copied there so the figure has its title); the others are named."""
+    directory = Path(directory)
+    spec = load_comparison(directory)
+    status = {e["label"]: entry_status(directory / e["run"], MAACConfig.from_dict(e["config"]))
+              for e in spec["entries"]}
+    done = [label for label, st in status.items() if st == "done"]
+    if not done:
+        states = ", ".join(f"{k} {v}" for k, v in status.items())
+        raise ValueError(f"{directory}: no method has finished yet ({states})")
+    out = directory / "partial"
+    out.mkdir(exist_ok=True)
+    (out / "comparison.json").write_text(json.dumps(dict(spec, entries=[e for e in spec["entries"]
+                                                                        if e["label"] in done]), indent=2))
+    collect_curves(directory, done).write(out / "curves.csv")
+    log(f"partial outputs of {len(done)} finished method(s) in {out}; not finished: "
+        + (", ".join(f"{k} ({v})" for k, v in status.items() if v != "done") or "none"))
+    return plot_outputs(out, window, log)
 
 
 def _title(spec: dict | None, n_episodes: int | None) -> str:
@@ -464,7 +490,11 @@ def main(argv=None) -> int:
     directory = None
     try:
         if args.plot_only:
-            plot_outputs(args.plot_only, args.smooth)
+            folder = Path(args.plot_only)
+            if not (folder / "curves.csv").exists() and (folder / "comparison.json").exists():
+                write_partial_outputs(folder, args.smooth)  # a comparison still training
+            else:
+                plot_outputs(folder, args.smooth)
             return 0
         explicit = explicit_fields(args)
         if args.resume:

@@ -116,6 +116,15 @@ def test_interrupted_comparison_resumed_gives_the_same_curves(comparison, tmp_pa
     directory = only_dir(tmp_path / "compare" / "rover_tower")
     assert "--resume" in capsys.readouterr().err
     assert not (directory / "curves.csv").exists()
+    # --plot-only on the unfinished comparison: the finished method's outputs in partial/, the other named.
+    assert compare.main(["--plot-only", str(directory)]) == 0
+    assert "not finished: maac_uniform (partial)" in capsys.readouterr().out
+    partial = an.Curves.read(directory / "partial" / "curves.csv")
+    assert partial.labels == ["maac"]
+    whole = an.Curves.read(comparison / "curves.csv")
+    np.testing.assert_array_equal(partial.matrix("maac")[2], whole.matrix("maac")[2])
+    assert [r["method"] for r in an.parse_md_table((directory / "partial" / "final.md").read_text())] == ["maac"]
+    assert (directory / "partial" / "curves.png").exists()
     monkeypatch.setattr(Run, "_chunk_fn", original)
     maac_metrics = (directory / "runs" / "maac" / "metrics.csv").read_text()
     assert compare.main(["--resume", str(directory), "--no-progress"]) == 0
