@@ -26,6 +26,23 @@ import envs_jax
 from envs_jax import TimeLimit
 
 
+def pytest_configure(config):
+    """One persistent XLA compilation cache per test session, shared by the pytest-xdist workers.
+
+    The workers (``-n 2`` in ``pyproject.toml``) each compile what their tests need; many tests
+    build the same tiny programs (``tests/test_methods.py``'s configurations are reused by the
+    experiment tests), so a program compiled by one worker is read from disk by the other.  The
+    cache is keyed by the program, JAX version and flags, so it cannot change a result.
+    """
+    import os
+    import tempfile
+
+    run_id = getattr(config, "workerinput", {}).get("testrunuid") or f"pid{os.getpid()}"
+    path = os.path.join(tempfile.gettempdir(), f"maac-jax-test-xla-cache-{run_id}")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def _rollout(tl, params, reset_key, step_keys, actions):
     """One TimeLimit episode stream under ``lax.scan``: ``(obs0, per-step outputs)``."""
     obs0, state = tl.reset(reset_key, params)
