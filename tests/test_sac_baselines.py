@@ -23,7 +23,7 @@ from maac_jax.config import default_config, MAACConfig
 from maac_jax.losses import Batch, make_losses
 from maac_jax.methods import get_method
 from maac_jax.methods.critics import (COMA_SHARED_PARAMS, COMACritic, MADDPGCritic, maddpg_sac_critic, other_agents,
-                                      real_obs_index)
+                                      true_entries)
 from maac_jax.methods.sac import SAC_FIELDS, loss_config
 from maac_jax.methods.sizing import _maac_reference, matched_critic_hidden, param_counts
 from maac_jax.networks import Policies
@@ -144,7 +144,7 @@ def test_critic_shapes_at_default_sizes(method, env_name, n_agents):
 
 
 def test_index_helpers():
-    idx = real_obs_index((3, 1, 2), 3)
+    idx = true_entries(np.arange(9.0).reshape(1, 3, 3), (3, 1, 2))[0]
     chex.assert_shape(idx, (6,))
     np.testing.assert_array_equal(idx, [0, 1, 2, 3, 6, 7])
     others = other_agents(4)

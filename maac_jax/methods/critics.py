@@ -33,6 +33,7 @@ per agent.
 """
 from __future__ import annotations
 
+import itertools
 from typing import Sequence
 
 import flax.linen as nn
@@ -50,9 +51,20 @@ def _as_onehot(actions, obs, n_actions: int):
     return jnp.argmax(actions, axis=-1), actions
 
 
-def real_obs_index(obs_dims: Sequence[int], width: int) -> np.ndarray:
-    """Indices of the true entries of a flattened padded observation ``[A * width]``, agent-major."""
-    return np.concatenate([a * width + np.arange(d) for a, d in enumerate(obs_dims)])
+def true_entries(obs, obs_dims: Sequence[int]):
+    """``[..., A, D] -> [..., sum(obs_dims)]``: every agent's true observation entries, agent-major.
+
+    Static slices of the runs of agents with equal sizes (no gather: a gather of these
+    columns, and its transpose, are several times slower on CPU)."""
+    lead, n_agents, width = obs.shape[:-2], obs.shape[-2], obs.shape[-1]
+    if all(d == width for d in obs_dims):
+        return obs.reshape(lead + (n_agents * width,))
+    pieces, a = [], 0
+    for d, run in itertools.groupby(obs_dims):
+        n = len(list(run))
+        pieces.append(obs[..., a:a + n, :d].reshape(lead + (n * d,)))
+        a += n
+    return jnp.concatenate(pieces, axis=-1)
 
 
 def other_agents(n_agents: int) -> np.ndarray:
@@ -75,8 +87,7 @@ def joint_inputs(obs, onehot, obs_dims: Sequence[int]):
     and ``a`` holds every agent's one-hot action, each feature normalised by
     the batch's statistics.
     """
-    n_batch, n_agents, width = obs.shape
-    o = obs.reshape(n_batch, n_agents * width)[:, real_obs_index(obs_dims, width)]
+    o = true_entries(obs, obs_dims)
     return _normalise(o, axis=0), _normalise(jnp.swapaxes(onehot, 0, 1), axis=1)
 
 

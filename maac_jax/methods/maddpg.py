@@ -96,7 +96,6 @@ with replacement (the code's without).
 from __future__ import annotations
 
 import functools
-import itertools
 from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
@@ -105,6 +104,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from maac_jax.methods.critics import true_entries
 from maac_jax.networks import BN_MOMENTUM, StackedDense, batch_norm, input_mask
 from maac_jax.optim import global_norm, per_agent_norm, soft_update, torch_adam, torch_clip_by_global_norm
 
@@ -235,21 +235,6 @@ class Networks(NamedTuple):
     centralised: bool
     obs_dims: tuple
 
-    def true_obs(self, obs):
-        """``[..., A, D] -> [..., sum(dims)]``: every agent's true entries, in agent order.
-
-        Static slices of runs of agents with equal sizes (no gather): the code's critic sees
-        true sizes."""
-        lead, n_agents, width = obs.shape[:-2], obs.shape[-2], obs.shape[-1]
-        if all(d == width for d in self.obs_dims):
-            return obs.reshape(lead + (n_agents * width,))
-        pieces, a = [], 0
-        for d, run in itertools.groupby(self.obs_dims):
-            n = len(list(run))
-            pieces.append(obs[..., a:a + n, :d].reshape(lead + (n * d,)))
-            a += n
-        return jnp.concatenate(pieces, axis=-1)
-
     def joint_input(self, obs, onehot):
         """``maddpg``'s critic input ``[B, sum(dims) + A U]``: ``[o_1 .. o_A, a_1 .. a_A]``.
 
@@ -259,7 +244,7 @@ class Networks(NamedTuple):
 
     def joint_parts(self, obs, onehot):
         """The two parts of :meth:`joint_input`: ``([..., sum(dims)], [..., A U])``."""
-        return self.true_obs(obs), onehot.reshape(onehot.shape[:-2] + (-1,))
+        return true_entries(obs, self.obs_dims), onehot.reshape(onehot.shape[:-2] + (-1,))
 
     def critic_parts(self, obs, onehot):
         """Every critic's input as ``(observation part, action part)``, agent-major ``[A, B, .]``.
@@ -493,13 +478,12 @@ def make_learner(config, env, centralised: bool):
         if centralised:  # every target policy on every minibatch
             target_onehot = onehot_from_logits(jax.vmap(functools.partial(
                 policy_logits, state.target_policy_params, state.target_policy_stats))(batches.next_obs))
+            next_x = parts(batches.next_obs, target_onehot)
         else:  # own only: the diagonal
-            own_next = jnp.swapaxes(diag(batches.next_obs), 0, 1)
-            own = onehot_from_logits(jnp.swapaxes(
-                policy_logits(state.target_policy_params, state.target_policy_stats, own_next), 0, 1))
-            target_onehot = jnp.zeros_like(buffer_onehot).at[agents, :, agents].set(own)
-        next_q = nets.critic.apply({"params": state.target_critic_params}, parts(batches.next_obs, target_onehot),
-                                   train=True)[..., 0]
+            own_next = diag(batches.next_obs)  # [A, B, D]
+            next_x = own_next, onehot_from_logits(jnp.swapaxes(policy_logits(
+                state.target_policy_params, state.target_policy_stats, jnp.swapaxes(own_next, 0, 1)), 0, 1))
+        next_q = nets.critic.apply({"params": state.target_critic_params}, next_x, train=True)[..., 0]
         y = jax.lax.stop_gradient(diag(batches.reward) + config.gamma * next_q)  # [A, B]
         x = parts(batches.obs, buffer_onehot)
 
