@@ -9,13 +9,16 @@ checkpoint, buffer-saving, progress and plot options may change then).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
+from maac_jax import distributed
 from maac_jax.checkpoint import CheckpointError
 from maac_jax.config import add_arguments, default_config, from_args
 from experiments import _early_signals
 from maac_jax.methods import METHODS, get_method
-from maac_jax.runner import Run, RunInterrupted, RunOptions, read_run_config, request_stop, stop_on_signals
+from maac_jax.runner import Run, RunInterrupted, RunOptions, new_run_dir, read_run_config, request_stop, stop_on_signals
 
 
 def build_parser(env: str, description: str) -> argparse.ArgumentParser:
@@ -33,7 +36,19 @@ def build_parser(env: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress line")
     p.add_argument("--no-plot", action="store_true", help="no learning-curve PNG at the end")
     add_tensorboard_flag(p)
+    add_process_arguments(p)
     return p
+
+
+def add_process_arguments(p: argparse.ArgumentParser) -> None:
+    """``--coordinator``, ``--num-processes``, ``--process-id``: a run split over processes (hosts)."""
+    g = p.add_argument_group("several processes / hosts (maac_jax.distributed; each trains its slice of the seeds)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                   help="address of process 0's coordination service (default: $JAX_COORDINATOR_ADDRESS)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="P",
+                   help="processes in the run; --seeds must be a multiple of it (default: $JAX_NUM_PROCESSES or 1)")
+    g.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process, 0..P-1 (default: $JAX_PROCESS_ID or 0)")
 
 
 def add_checkpoint_arguments(p: argparse.ArgumentParser) -> None:
@@ -75,11 +90,14 @@ def main(env: str, description: str, argv=None, env_options=None) -> int:
             to_kwargs = env_options(parser) if env_options else (lambda a: {})
             add_arguments(parser, defaults)
             args = parser.parse_args(argv)
-            started.append(_prepare(env, args, argv, defaults, to_kwargs, parser))
+            processes = _processes(args, parser)
+            started.append(_prepare(env, args, argv, defaults, to_kwargs, parser, processes))
             run_dir = started[0].train()
     except KeyboardInterrupt:
         print(f"interrupted; {_interrupted_where(started[0] if started else None)}", file=sys.stderr)
         return 130
+    if processes.multi:
+        run_dir = _gather(run_dir, processes, started[0].options.plot)
     diverged = started[0].diverged_report()
     if diverged:
         for d in diverged:
@@ -118,28 +136,84 @@ def _interrupted_where(run) -> str:
             f"{run.checkpointer.directory}; continue with --resume {run.run_dir}")
 
 
-def _prepare(env, args, argv, defaults, to_kwargs, parser) -> Run:
+def _processes(args, parser) -> distributed.Processes:
+    """This process's place in the run (flags, else the JAX_* variables); starts JAX's runtime if several."""
+    try:
+        processes = distributed.Processes.from_flags(args.coordinator, args.num_processes, args.process_id)
+        if processes.multi and not args.resume:
+            processes.seed_slice(args.seeds)  # refused here, before any process waits for another
+    except ValueError as e:
+        parser.exit(2, f"error: {e}\n")
+    distributed.initialize(processes)
+    return processes
+
+
+def _prepare(env, args, argv, defaults, to_kwargs, parser, processes=distributed.Processes()) -> Run:
     """The run to train: validated config and options, or the resumed run.
 
     Configuration and run-folder problems exit with one line (code 2) here,
-    before training starts; nothing below this catches errors.
+    before training starts; nothing below this catches errors.  In a run of
+    several processes each one trains its slice of the seeds in
+    ``RUN/process-<i>/`` (:mod:`maac_jax.distributed`).
     """
     try:
         if args.resume:
-            overrides = resume_overrides(parser, argv, args, env)
-            run = Run.resume(args.resume, overrides)
+            folder = Path(args.resume)
+            if processes.multi:
+                folder = distributed.check_layout(args.resume, processes)
+                given = sorted(explicit_options(parser, argv) - {"process_id", "coordinator"})
+                distributed.agree(processes, {d: str(getattr(args, d)) for d in given})
+                distributed.release()
+            elif distributed.is_process_folder(folder / "process-0"):
+                n = json.loads((folder / "process-0" / distributed.LAYOUT_FILE).read_text())["num_processes"]
+                raise ValueError(f"{folder} is a run of {n} processes; resume it with --num-processes {n} "
+                                 "(one command per process)")
+            overrides = resume_overrides(parser, argv, args, env, folder, processes.num_processes)
+            run = Run.resume(folder, overrides)
             print(f"resuming {run.run_dir} at episode {run.batches_done * run.config.n_rollouts}", file=sys.stderr)
         else:
             config = from_args(args, defaults, env=env, env_kwargs=to_kwargs(args))
-            options = RunOptions(n_seeds=args.seeds, out_dir=args.out, chunk_batches=args.chunk,
+            offset, count = processes.seed_slice(args.seeds)
+            if processes.multi:  # agree on the command and the folder before any device exists (see release)
+                distributed.agree(processes, dict(config=config.to_dict(), seeds=args.seeds, out=args.out,
+                                                  devices=args.devices))
+                top = distributed.share(
+                    "run_dir", str(new_run_dir(args.out, env, config.method)) if processes.process_id == 0 else None,
+                    processes)
+                distributed.release()
+            options = RunOptions(n_seeds=count, out_dir=args.out, chunk_batches=args.chunk,
                                  checkpoint_every=args.checkpoint_every, save_buffer=args.save_buffer,
                                  progress=not args.no_progress, plot=not args.no_plot,
                                  tensorboard=bool(args.tensorboard), devices=args.devices)
-            run = Run.create(config, options)
-            print(f"run folder: {run.run_dir}", file=sys.stderr)
+            if not processes.multi:
+                run = Run.create(config, options)
+                print(f"run folder: {run.run_dir}", file=sys.stderr)
+                return run
+            folder = distributed.process_dir(top, processes.process_id)
+            run = Run.create(config.replace(seed=config.seed + offset), options, folder)
+            distributed.write_layout(folder, processes, args.seeds, config.seed)
+            print(f"run folder: {top} (process {processes.process_id} of {processes.num_processes}: seeds "
+                  f"{run.seeds[0]}..{run.seeds[-1]} in {folder})", file=sys.stderr)
     except (ValueError, CheckpointError) as e:
         parser.exit(2, f"error: {e}\n")
     return run
+
+
+def _gather(folder: Path, processes: distributed.Processes, plot: bool) -> Path:
+    """The last process to finish merges the process folders into the run folder (when it sees them all)."""
+    top = Path(folder).parent
+    if distributed.merge(top, processes.num_processes):
+        print(f"note: process {processes.process_id} finished; the run's metrics are merged into {top} when the "
+              f"last process finishes (or run python -m maac_jax.distributed merge {top} once every "
+              "process folder is there)", file=sys.stderr)
+        return folder
+    if plot:
+        from maac_jax.plotting import plot_learning_curve
+
+        config, _ = read_run_config(folder)
+        plot_learning_curve(top / "metrics.csv", top / "learning_curve.png",
+                            title=f"{config.method} on {config.env} ({processes.num_processes} processes)")
+    return top
 
 
 # -- options on --resume --------------------------------------------------------------------
@@ -173,19 +247,22 @@ def explicit_options(parser: argparse.ArgumentParser, argv) -> set[str]:
     return set(vars(given))
 
 
-def resume_overrides(parser, argv, args, env: str) -> dict:
+def resume_overrides(parser, argv, args, env: str, run_dir=None, num_processes: int = 1) -> dict:
     """``Run.resume`` overrides for ``--resume``; exits (code 2) on options it cannot honour.
 
     The length, chunk, checkpoint cadence, buffer saving, progress and plot
     options are honoured.  Any other option given must equal the saved run's
     value (a no-op); a different value is refused with a message naming it.
     """
-    given = explicit_options(parser, argv) - {"resume"}
-    config, options = read_run_config(args.resume)  # CheckpointError: handled by the caller
+    given = explicit_options(parser, argv) - {"resume", "coordinator", "num_processes", "process_id"}
+    config, options = read_run_config(run_dir or args.resume)  # CheckpointError: handled by the caller
     if config.env != env:
         parser.exit(2, f"error: {args.resume} is a {config.env} run; resume it with python -m experiments.{config.env}\n")
     saved_config = config.to_dict()
-    saved_options = dict(seeds=options.n_seeds, out=options.out_dir)
+    saved_options = dict(seeds=options.n_seeds * num_processes, out=options.out_dir)
+    if num_processes > 1:  # each process folder holds its slice: seed = the run's first seed + offset
+        layout = json.loads((Path(run_dir) / distributed.LAYOUT_FILE).read_text())
+        saved_config["seed"] = layout["first_seed"]
     overrides, refused = {}, []
     flags = {a.dest: a.option_strings[0] for a in parser._actions if a.option_strings}
     for dest in sorted(given):

@@ -264,7 +264,7 @@ def _widened(obs: jax.Array) -> jax.Array:
 
 def available_memory_bytes() -> int | None:
     """Free memory of the default device (host RAM on CPU), or ``None`` if unknown."""
-    dev = jax.devices()[0]
+    dev = jax.local_devices()[0]
     if dev.platform != "cpu":
         try:
             stats = dev.memory_stats() or {}

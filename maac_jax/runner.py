@@ -325,7 +325,7 @@ def _compiled(config: MAACConfig, n_seeds: int, n_devices: int = 1):
     init = jax.vmap(trainer.init)
     run = jax.vmap(trainer.run, in_axes=(0, None, None, None))
     if n_devices == 1:
-        device = jax.devices()[0]
+        device = jax.local_devices()[0]
         chunk = jax.jit(lambda state, first, start, n: run(state, first, n, start), static_argnums=3)
         return trainer, jax.jit(init), chunk, lambda tree: jax.device_put(tree, device)
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -344,6 +344,11 @@ def _compiled(config: MAACConfig, n_seeds: int, n_devices: int = 1):
     sharded_init = jax.shard_map(init, mesh=mesh, in_specs=seeds, out_specs=seeds, check_vma=False)
     return (trainer, jax.jit(sharded_init), jax.jit(chunk, static_argnums=3),
             lambda tree: jax.device_put(tree, sharding))
+
+
+def validate_run(config: MAACConfig, options: RunOptions) -> None:
+    """Builds the trainer (cached) so that configuration problems raise ``ValueError`` before anything is written."""
+    _compiled(config.replace(n_episodes=config.n_rollouts), options.n_seeds, options.n_devices())
 
 
 class Run:
@@ -379,7 +384,7 @@ class Run:
         Configuration problems raise ``ValueError`` here, before anything is
         written; the initial state is computed by :meth:`train`.
         """
-        _compiled(config.replace(n_episodes=config.n_rollouts), options.n_seeds, options.n_devices())  # validates
+        validate_run(config, options)
         run_dir = Path(run_dir) if run_dir is not None else new_run_dir(options.out_dir, config.env, config.method)
         run_dir.mkdir(parents=True, exist_ok=True)
         run = cls(run_dir, config, options)
@@ -609,13 +614,13 @@ def _check_memory(buffer, n_seeds: int) -> None:
 
 
 def _committed(tree):
-    """``tree`` committed to the default device (no copy).
+    """``tree`` committed to this process's first device (no copy).
 
     Restored checkpoints are committed arrays and jit compiles separately for
     committed and uncommitted inputs; committing fresh states too lets a run
     resumed in the same process reuse the compiled chunk.
     """
-    return jax.device_put(tree, jax.devices()[0])
+    return jax.device_put(tree, jax.local_devices()[0])
 
 
 def read_run_config(run_dir) -> tuple[MAACConfig, RunOptions]:
