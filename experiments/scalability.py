@@ -241,8 +241,9 @@ def main(argv=None) -> int:
                    help="CTC agent counts (presets)")
     p.add_argument("--pairs", type=int, nargs="+", default=[2, 4, 6, 8], help="Rover-Tower rover-tower pairs")
     p.add_argument("--n-landmarks", type=int, default=None, help="Rover-Tower landmarks (default: pairs + 2)")
-    p.add_argument("--methods", nargs="+", default=["maac", "maddpg_sac"], metavar="NAME",
-                   help="methods ('all': every registered one); the CTC table compares maac with the others")
+    p.add_argument("--methods", nargs="+", default=None, metavar="NAME",
+                   help="methods ('all': every registered one; default: maac maddpg_sac); the CTC table "
+                        "compares maac with the others")
     p.add_argument("--variant", action="append", default=[], metavar="METHOD:FIELD=VALUE[,...]",
                    help="an extra method with changed settings (see experiments.compare)")
     p.add_argument("--random-episodes", type=int, default=1200,
@@ -282,7 +283,7 @@ def main(argv=None) -> int:
                 raise ValueError(f"a size is given twice: {sizes}")
             if args.env == "rover_tower" and min(sizes) < 1:
                 raise ValueError("--pairs must be positive")
-            entries = compare.entries_from(args.methods, args.variant)
+            entries = compare.entries_from(args.methods or ["maac", "maddpg_sac"], args.variant)
             if args.env == "ctc" and ("maac" not in [e.label for e in entries] or len(entries) < 2):
                 raise ValueError("the CTC table compares maac with at least one other method: add them to --methods")
             options = compare.RunOptions(n_seeds=args.seeds, chunk_batches=args.chunk,

@@ -292,7 +292,8 @@ def check_fits(nbytes: int, what: str = "replay buffer", advice: str | None = No
     free = available_memory_bytes() if free is None else free
     if free is not None and nbytes > FIT_FRACTION * free:
         raise ValueError(
-            f"the {what} needs {nbytes / 2**30:.2f} GiB but only {free / 2**30:.2f} GiB is available; "
+            f"the {what} needs {nbytes / 2**30:.2f} GiB, more than {FIT_FRACTION:.0%} of the "
+            f"{free / 2**30:.2f} GiB available; "
             + (advice or "lower buffer_size (or the number of seeds)")
         )
 

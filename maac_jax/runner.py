@@ -168,7 +168,8 @@ def _pause_point(name: str, wait: bool = True) -> None:
 
     With ``MAAC_TEST_PAUSE_AT=name`` (or ``name:k`` for the k-th time the loop
     gets there, default the first), the loop writes ``MAAC_TEST_PAUSE_FILE``
-    on reaching ``name`` and, with ``wait``, blocks (up to 60 s) until a stop
+    on reaching ``name`` and, with ``wait``, blocks (up to 300 s: the test may be
+    starved on a loaded machine) until a stop
     is requested.  Points: ``compile`` (before the call that compiles a chunk,
     no wait: the compilation is the long part), ``chunk`` (a chunk dispatched
     and computing), ``save`` (an orbax save started and still writing).
@@ -184,7 +185,7 @@ def _pause_point(name: str, wait: bool = True) -> None:
     if _PAUSE_COUNTS[name] != int(nth or 1):
         return
     Path(os.environ["MAAC_TEST_PAUSE_FILE"]).write_text(name)
-    deadline = time.time() + 60
+    deadline = time.time() + 300
     while wait and not stop_requested() and time.time() < deadline:
         time.sleep(0.01)
 

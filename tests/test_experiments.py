@@ -189,6 +189,7 @@ def test_sigterm_and_ctrl_c_only_request_a_stop():
     # training process). A stop nobody acted on raises when the block ends.
     import os
     import signal
+    import time
 
     from maac_jax.runner import RunInterrupted, stop_on_signals, stop_requested
 
@@ -199,8 +200,10 @@ def test_sigterm_and_ctrl_c_only_request_a_stop():
                 assert not stop_requested()
                 os.kill(os.getpid(), sig)
                 os.kill(os.getpid(), sig)
-                for _ in range(100):  # the Python-level handler runs between bytecodes
-                    if stop_requested():
-                        break
+                # The Python-level handler runs between bytecodes of the main thread once the C-level
+                # one has run, which (XLA's threads may take the signal) can lag on a loaded machine.
+                deadline = time.time() + 30
+                while not stop_requested() and time.time() < deadline:
+                    time.sleep(0.001)
                 assert stop_requested()
         assert {s: signal.getsignal(s) for s in before} == before

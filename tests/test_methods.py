@@ -146,7 +146,12 @@ def test_vmapped_seeds_equal_separate_runs(setup):
     config = trainer.config
     _, init, chunk, _ = _compiled(config.replace(n_episodes=config.n_rollouts), 2)
     keys = seed_keys(11, 2)
-    both, m_both = chunk(init(keys), 0, 0, config.n_batches)
+    # One-batch chunks, as the host-loop tests (tests/test_methods_host.py) run: the same program.
+    both, parts = init(keys), []
+    for b in range(config.n_batches):
+        both, m = chunk(both, b, 0, 1)
+        parts.append(m)
+    m_both = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
     for s in range(2):
         alone, m_alone = run_fn(trainer.init(keys[s]), 0, config.n_batches)
         for a, b in zip(leaves(alone), leaves(jax.tree.map(lambda x: x[s], both))):

@@ -20,13 +20,15 @@ from maac_jax.runner import Run, RunOptions
 from test_methods import leaves, tiny_config  # pytest puts tests/ on sys.path
 
 
-# The host loop (interrupt, checkpoint, resume, CSV) once per kind of learner: SAC (MAAC's
-# state layout, shared by maac_uniform, maddpg_sac, coma_sac), MADDPG (per-agent optimisers;
-# ddpg has the same layout), COMA (on-policy, a counter in ``extra``, no target policies).
-@pytest.mark.parametrize("name", ["maac", "maddpg", "coma"])
+# The host loop (interrupt, checkpoint, resume, CSV) once per kind of learner besides SAC's
+# (MAAC's, tested in tests/test_checkpoint.py; maac_uniform, maddpg_sac and coma_sac share its state
+# layout): MADDPG (per-agent optimisers; ddpg has the same layout), COMA (on-policy, a counter in
+# ``extra``, no target policies).  Both runs use one-batch chunks, so they share one program;
+# chunking itself is tests/test_methods.py's test.
+@pytest.mark.parametrize("name", ["maddpg", "coma"])
 def test_interrupted_and_resumed_run_is_bit_identical(name, tmp_path):
     config = tiny_config(name)
-    full = Run.create(config, RunOptions(n_seeds=2, chunk_batches=config.n_batches, checkpoint_every=0,
+    full = Run.create(config, RunOptions(n_seeds=2, chunk_batches=1, checkpoint_every=0,
                                          progress=False, plot=False), tmp_path / "full")
     full.train()
 

@@ -282,6 +282,12 @@ def test_scalability_ctc_table(tmp_path, monkeypatch, capsys):
         assert len(list(csv.DictReader(f))) == 4
     for size in ("agents4", "agents8"):
         assert (d / size / "curves.png").exists() and (d / size / "final.md").exists()
+    # Resuming (its --methods default must not count as a change) continues the same experiment.
+    assert scalability.main(["--resume", str(d), "--no-progress"]) == 0
+    assert (d / "table.md").read_text() == text
+    with pytest.raises(SystemExit):
+        scalability.main(["--resume", str(d), "--methods", "maac"])
+    assert "--methods cannot change on --resume" in capsys.readouterr().err
 
 
 def test_scalability_rover_tower_plot(tmp_path, monkeypatch, capsys):
