@@ -22,7 +22,8 @@ seeds of each seed's mean reward over the last 10 % of its episodes.  Each
 size is a comparison folder (``experiments.compare``) under
 ``OUT/scalability/<env>/<time>/<size>/``, so every method run is
 checkpointed; ``--resume DIR`` continues an interrupted experiment (finished
-runs are skipped) and ``--plot-only DIR`` redraws from the CSVs.
+runs are skipped) and ``--plot-only DIR`` redraws from the CSVs (of the sizes
+that have finished, naming the others).
 """
 from __future__ import annotations
 
@@ -139,14 +140,21 @@ def train(directory, progress: bool, tensorboard, log=print) -> None:
             log(f"random policy on {s['label']}: {result['mean']:+.3f} over {result['episodes']} episodes")
 
 
-def size_results(directory) -> list[dict]:
-    """Per size and method: the final reward (mean, s.e., 95 % t half-width over seeds)."""
+def size_results(directory, finished_only: bool = False, log=print) -> list[dict]:
+    """Per size and method: the final reward (mean, s.e., 95 % t half-width over seeds).
+
+    A size without results raises ``ValueError``, or with ``finished_only`` is
+    left out (and named).
+    """
     from experiments._analysis import Curves, final_stats, t_interval
 
     spec = load_spec(directory)
     rows = []
     for s in spec["sizes"]:
         sub = Path(directory) / s["label"]
+        if not (sub / "curves.csv").exists() and finished_only:
+            log(f"{s['label']}: not finished, left out")
+            continue
         if not (sub / "curves.csv").exists():
             raise ValueError(f"{sub} has no curves.csv yet; train it first")
         stats = final_stats(Curves.read(sub / "curves.csv"))
@@ -178,9 +186,15 @@ def ctc_table(rows: list[dict], maac: str = "maac") -> tuple[list[dict], str]:
         low = next(iter(methods.values()))["random"]
         best_label = max(methods, key=lambda m: methods[m]["mean"])
         high = methods[best_label]["mean"]
-        norm = {m: float(range_normalise(v["mean"], low, high)) for m, v in methods.items()}
+        if high > low:
+            norm = {m: float(range_normalise(v["mean"], low, high)) for m, v in methods.items()}
+        else:  # no method above the random policy yet: the range is empty or upside down
+            norm = {m: math.nan for m in methods}
         cells = []
         for o in others:
+            if high <= low:
+                cells.append("n/a (no method above the random policy)")
+                continue
             imp = improvement(norm[maac], norm[o])
             cells.append(f"{norm[maac]:.3f} / {norm[o]:.3f}, " + ("n/a" if math.isnan(imp) else f"{100 * imp:+.0f} %"))
         lines.append(f"| {n} | {low:.3f} | {high:.3f} ({best_label}) | " + " | ".join(cells) + " |")
@@ -192,17 +206,20 @@ def ctc_table(rows: list[dict], maac: str = "maac") -> tuple[list[dict], str]:
                "reward: for each agent count the range runs from the uniform random policy's mean episode reward "
                "(its own evaluation in the same environment) to the best method's final reward, "
                "normalised = (r - r_random) / (r_best - r_random), improvement = (n_maac - n_other) / n_other "
-               "(n/a when n_other <= 0). Final reward: mean over seeds of each seed's mean reward over the last "
+               "(n/a when n_other <= 0, and for an agent count where no method's final reward is above the random "
+               "policy's). Final reward: mean over seeds of each seed's mean reward over the last "
                "10 % of its episodes (per agent the episode return, averaged over agents).")
     return out, caption + "\n\n" + "\n".join(lines) + "\n"
 
 
-def write_outputs(directory, log=print):
+def write_outputs(directory, log=print, finished_only: bool = False):
     """``table.md`` (CTC) or ``scalability.png`` (Rover-Tower), and ``scalability.csv``; returns the figure
-    (Rover-Tower, not closed) or the table text (CTC)."""
+    (Rover-Tower, not closed) or the table text (CTC).  ``finished_only``: from the sizes that have results."""
     directory = Path(directory)
     spec = load_spec(directory)
-    rows = size_results(directory)
+    rows = size_results(directory, finished_only, log)
+    if not rows:
+        raise ValueError(f"{directory}: no size has finished yet")
     result = None
     if spec["env"] == "ctc":
         rows, text = ctc_table(rows)
@@ -258,8 +275,9 @@ def main(argv=None) -> int:
         if args.plot_only:
             directory = Path(args.plot_only)
             for s in load_spec(directory)["sizes"]:
-                compare.plot_outputs(directory / s["label"], args.smooth)
-            write_outputs(directory)
+                if (directory / s["label"] / "curves.csv").exists():
+                    compare.plot_outputs(directory / s["label"], args.smooth)
+            write_outputs(directory, finished_only=True)
             return 0
         explicit = explicit_fields(args)
         if args.resume:

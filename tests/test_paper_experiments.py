@@ -290,6 +290,17 @@ def test_scalability_ctc_table(tmp_path, monkeypatch, capsys):
     assert "--methods cannot change on --resume" in capsys.readouterr().err
 
 
+def test_scalability_table_when_no_method_beats_the_random_policy():
+    # 4 agents: random -7.5, both methods below it (an early budget); 8 agents: the normal case.
+    rows = [dict(n_agents=4, method="maac", mean=-10.0, random=-7.5), dict(n_agents=4, method="b", mean=-10.5, random=-7.5),
+            dict(n_agents=8, method="maac", mean=-2.0, random=-6.0), dict(n_agents=8, method="b", mean=-4.0, random=-6.0)]
+    out, text = scalability.ctc_table(rows)
+    table = an.parse_md_table(text)
+    assert table[0]["maac vs b: normalised (maac / b), improvement"] == "n/a (no method above the random policy)"
+    assert table[1]["maac vs b: normalised (maac / b), improvement"] == "1.000 / 0.500, +100 %"
+    assert all(math.isnan(r["normalised"]) for r in out if r["n_agents"] == 4)
+
+
 def test_scalability_rover_tower_plot(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(compare, "train_comparison", _fake_training(lambda n, label, s: n + (label == "maac") + s))
     argv = ["rover_tower", "--pairs", "2", "3", *METHODS, "--seeds", "2", "--n-rollouts", "2", "--n-episodes", "20",
