@@ -9,7 +9,6 @@ checkpoint, buffer-saving, progress and plot options may change then).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -165,7 +164,7 @@ def _prepare(env, args, argv, defaults, to_kwargs, parser, processes=distributed
                 distributed.agree(processes, {d: str(getattr(args, d)) for d in given})
                 distributed.release()
             elif distributed.is_process_folder(folder / "process-0"):
-                n = json.loads((folder / "process-0" / distributed.LAYOUT_FILE).read_text())["num_processes"]
+                n = distributed.read_layout(folder / "process-0")["num_processes"]
                 raise ValueError(f"{folder} is a run of {n} processes; resume it with --num-processes {n} "
                                  "(one command per process)")
             overrides = resume_overrides(parser, argv, args, env, folder, processes.num_processes)
@@ -261,8 +260,7 @@ def resume_overrides(parser, argv, args, env: str, run_dir=None, num_processes: 
     saved_config = config.to_dict()
     saved_options = dict(seeds=options.n_seeds * num_processes, out=options.out_dir)
     if num_processes > 1:  # each process folder holds its slice: seed = the run's first seed + offset
-        layout = json.loads((Path(run_dir) / distributed.LAYOUT_FILE).read_text())
-        saved_config["seed"] = layout["first_seed"]
+        saved_config["seed"] = distributed.read_layout(run_dir)["first_seed"]
     overrides, refused = {}, []
     flags = {a.dest: a.option_strings[0] for a in parser._actions if a.option_strings}
     for dest in sorted(given):

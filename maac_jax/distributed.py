@@ -46,8 +46,7 @@ from pathlib import Path
 import numpy as np
 
 LAYOUT_FILE = "processes.json"
-BARRIER_TIMEOUT_S = 7 * 24 * 3600  # the end-of-training barrier waits for the slowest process
-SHARE_TIMEOUT_S = 600
+SHARE_TIMEOUT_S = 600  # how long a process waits for the others to start and publish
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,7 +182,7 @@ def _client():
     return distributed.global_state.client
 
 
-def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
+def barrier(name: str, timeout_s: float = SHARE_TIMEOUT_S) -> None:
     """Waits until every process reached the barrier ``name`` (a no-op without the runtime)."""
     client = _client()
     if client is not None:
@@ -243,6 +242,11 @@ def is_process_folder(run_dir) -> bool:
     return (Path(run_dir) / LAYOUT_FILE).is_file()
 
 
+def read_layout(folder) -> dict:
+    """The ``processes.json`` of a process folder (see :func:`write_layout`)."""
+    return json.loads((Path(folder) / LAYOUT_FILE).read_text())
+
+
 def merge(run_dir, num_processes: int) -> list[str]:
     """Writes ``run_dir/metrics.csv`` and ``summary.json`` from the process folders.
 
@@ -292,7 +296,7 @@ def main(argv=None) -> int:
     found = sorted(Path(args.run_dir).glob("process-*"))
     if not found:
         p.exit(2, f"error: {args.run_dir} has no process-* folders\n")
-    n = json.loads((found[0] / LAYOUT_FILE).read_text())["num_processes"]
+    n = read_layout(found[0])["num_processes"]
     missing = merge(args.run_dir, n)
     if missing:
         p.exit(2, f"error: not finished or not here: {', '.join(missing)}\n")
