@@ -12,8 +12,23 @@ Compiling dominates the run time of these tests, so:
   required plain-Python-loop comparison, and reused afterwards;
 - results are turned into numpy before indexing (indexing a jax array
   eagerly compiles a slicing operation for every distinct index).
+
+The suite compiles with XLA's CPU backend at optimisation level 0
+(``--xla_backend_optimization_level=0``, added to ``XLA_FLAGS`` here, before
+JAX starts, and so inherited by the pytest-xdist workers and the tests'
+subprocesses): these tiny programs spend far more time compiling than
+running, and level 0 compiles them about 40 % faster (the method tests: 187 s -> 119 s).  Every test compares
+programs built with the same flags, or with a tolerance; the results differ
+from the optimised build's only by float rounding.  An ``XLA_FLAGS`` that
+already sets the level is left alone (``XLA_FLAGS=--xla_backend_optimization_level=3
+python -m pytest`` runs the suite on the optimised build).
 """
 from __future__ import annotations
+
+import os
+
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
 
 import functools
 
@@ -34,7 +49,6 @@ def pytest_configure(config):
     experiment tests), so a program compiled by one worker is read from disk by the other.  The
     cache is keyed by the program, JAX version and flags, so it cannot change a result.
     """
-    import os
     import tempfile
 
     run_id = getattr(config, "workerinput", {}).get("testrunuid") or f"pid{os.getpid()}"

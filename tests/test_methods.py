@@ -6,6 +6,9 @@ contract every method must keep with the trainer and the host loop.
 """
 from __future__ import annotations
 
+import csv
+import json
+
 import chex
 import jax
 import numpy as np
@@ -87,14 +90,32 @@ def test_method_defaults_are_applied_and_recorded():
 
 
 # -- the program, for every method --------------------------------------------------------------
-# Compiling dominates: per method one unvmapped program of the whole run, one of half of it
-# (chunks, checkpoint round trip) and the runner's vmapped chunk of the whole run (shared with
-# the host-loop tests below and tests/test_paper_experiments.py through the runner's cache).
+# Compiling dominates: per method two programs, the unvmapped program of the whole run and the
+# runner's vmapped one-batch chunk of two seeds (the host loop's program: shared with
+# tests/test_methods_host.py and tests/test_paper_experiments.py through the persistent cache).
+# Chunking is checked by the second against the first (one-batch chunks against one scan over the
+# run, to float32 rounding since one is vmapped); checkpointing by the host loop, interrupted and
+# resumed, against the uninterrupted chunks, bit for bit.
 @pytest.fixture(scope="module")
 def whole(setup):
     trainer, run_fn = setup
     state0 = trainer.init(jax.random.PRNGKey(3))
     return state0, run_fn(state0, 0, trainer.config.n_batches)
+
+
+@pytest.fixture(scope="module")
+def vmapped(setup):
+    """Two seeds (the host loop's keys) in one-batch chunks of the runner's program: (state, metrics [S, B])."""
+    from maac_jax.runner import _compiled
+
+    trainer, _ = setup
+    config = trainer.config
+    _, init, chunk, place = _compiled(config.replace(n_episodes=config.n_rollouts), 2, 1)  # the runs' cache key
+    state, parts = place(init(place(seed_keys(config.seed, 2)))), []  # as Run places them
+    for b in range(config.n_batches):
+        state, m = chunk(state, b, 0, 1)
+        parts.append(m)
+    return state, jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
 
 
 def test_metrics_have_the_declared_shapes_and_training_changes_the_weights(setup, whole):
@@ -116,45 +137,59 @@ def test_metrics_have_the_declared_shapes_and_training_changes_the_weights(setup
                                                               leaves(getattr(state, field)))), field
 
 
-def test_chunked_and_checkpointed_run_equals_one_unchunked_run(setup, whole, tmp_path):
-    """Two chunks, with an orbax save and restore of the whole state between them, are bit-identical
-    to one call over the whole run."""
-    from maac_jax.checkpoint import Checkpointer
-
-    trainer, run_fn = setup
-    nb = trainer.config.n_batches
-    state0, (one, m_one) = whole
-    half, m_a = run_fn(state0, 0, nb // 2)
-    ckpt = Checkpointer(tmp_path / "ckpt")
-    ckpt.save(nb // 2, half, dict(batches_done=nb // 2))
-    like = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
-    restored, meta = ckpt.restore(like)
-    assert meta["batches_done"] == nb // 2
-    for a, b in zip(leaves(half), leaves(restored)):
-        np.testing.assert_array_equal(a, b)
-    two, m_b = run_fn(restored, nb // 2, nb // 2)
-    for a, b in zip(leaves(one), leaves(two)):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(np.asarray(m_one["episode_return"]),
-                                  np.concatenate([m_a["episode_return"], m_b["episode_return"]]))
-
-
-def test_vmapped_seeds_equal_separate_runs(setup):
-    from maac_jax.runner import _compiled
-
+def test_vmapped_chunks_equal_separate_unchunked_runs(setup, vmapped):
     trainer, run_fn = setup
     config = trainer.config
-    _, init, chunk, _ = _compiled(config.replace(n_episodes=config.n_rollouts), 2)
-    keys = seed_keys(11, 2)
-    # One-batch chunks, as the host-loop tests (tests/test_methods_host.py) run: the same program.
-    both, parts = init(keys), []
-    for b in range(config.n_batches):
-        both, m = chunk(both, b, 0, 1)
-        parts.append(m)
-    m_both = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
+    both, m_both = vmapped
+    keys = seed_keys(config.seed, 2)
     for s in range(2):
         alone, m_alone = run_fn(trainer.init(keys[s]), 0, config.n_batches)
         for a, b in zip(leaves(alone), leaves(jax.tree.map(lambda x: x[s], both))):
             np.testing.assert_allclose(a.astype(np.float64), b.astype(np.float64), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(m_alone["episode_return"], m_both["episode_return"][s], rtol=1e-5, atol=1e-5)
     assert not np.allclose(m_both["episode_return"][0], m_both["episode_return"][1])
+
+
+def test_interrupted_and_resumed_host_loop_equals_the_uninterrupted_chunks(setup, vmapped, tmp_path):
+    """The host loop stopped by Ctrl-C after three batches (periodic checkpoint at 2, emergency one at 3),
+    resumed from its orbax checkpoint, ends in the uninterrupted chunks' state and metrics, bit for bit."""
+    from maac_jax.runner import Run, RunOptions, metric_rows
+
+    trainer, _ = setup
+    config = trainer.config
+    both, m_both = vmapped
+    run = Run.create(config, RunOptions(n_seeds=2, chunk_batches=1, checkpoint_every=2, progress=False,
+                                        plot=False), tmp_path / "run")
+    original, calls = run._chunk_fn, {"n": 0}
+
+    def chunk_fn(n):
+        fn = original(n)
+
+        def wrapped(*args):
+            if calls["n"] == 3:
+                raise KeyboardInterrupt
+            calls["n"] += 1
+            return fn(*args)
+
+        return wrapped
+
+    run._chunk_fn = chunk_fn
+    with pytest.raises(KeyboardInterrupt):
+        run.train()
+    resumed = Run.resume(tmp_path / "run")
+    assert resumed.batches_done == 3
+    resumed.train()
+    assert resumed.batches_done == config.n_batches
+    for a, b in zip(leaves(both), leaves(resumed.state)):
+        np.testing.assert_array_equal(a, b)
+    with open(tmp_path / "run" / "metrics.csv", newline="") as f:
+        rows = sorted(csv.DictReader(f), key=lambda r: (int(r["seed"]), int(r["batch"])))
+    expected = metric_rows(m_both, 0, config, run.seeds, 0.0, trainer.metric_names)
+    assert len(rows) == len(expected) == 2 * config.n_batches
+    assert set(rows[0]) == set(expected[0])
+    columns = [c for c in expected[0] if c != "wall_time"]
+    np.testing.assert_array_equal([[float(r[c]) for c in columns] for r in rows],  # nan == nan (no update yet)
+                                  [[float(e[c]) for c in columns] for e in expected])
+    updated = [r for r in rows if int(r["updates_in_batch"]) > 0]
+    assert updated and all(np.isfinite(float(v)) for r in updated for v in r.values())
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["config"]["method"] == trainer.config.method

@@ -42,7 +42,8 @@ def _launch(argv: list[str], cache: str) -> subprocess.Popen:
     # one-process run reuse the programs the first leg compiled.
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=cache,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5")
-    env.pop("XLA_FLAGS", None)
+    # One CPU device per process, whatever the caller forces (the suite's other flags are kept).
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
     return subprocess.Popen([sys.executable, "-m", "experiments.ctc", *argv], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
 

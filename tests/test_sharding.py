@@ -69,7 +69,8 @@ print("RESULT " + json.dumps(out))
 
 
 def test_seeds_sharded_over_four_devices_equal_one_device_and_resume_exactly(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     tests = Path(__file__).parent
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), str(tests)], env=env,
                           cwd=tests.parent, capture_output=True, text=True, timeout=900)
