@@ -146,19 +146,33 @@ class Curves:
         return cls.from_rows(rows)
 
 
-def final_stats(curves: Curves, fraction: float = FINAL_FRACTION) -> dict[str, dict]:
-    """Per method: each seed's mean reward over its last ``fraction`` of episode batches, and their
+def final_stats(curves: Curves, fraction: float = FINAL_FRACTION, last_episodes: int | None = None) -> dict[str, dict]:
+    """Per method: each seed's mean reward over its last ``fraction`` of episode batches (or over the
+    batches of its last ``last_episodes`` episodes, a multiple of the episodes per batch), and their
     mean and standard error over seeds."""
     out = {}
     for label in curves.labels:
         episodes, seeds, rewards = curves.matrix(label)
-        n = tail_length(len(episodes), fraction)
+        if last_episodes is None:
+            n = tail_length(len(episodes), fraction)
+        else:
+            n = tail_batches(label, episodes, last_episodes)
         per_seed = rewards[:, -n:].mean(axis=1)
         mean, se = mean_and_se(per_seed)
         batch = int(episodes[0]) if len(episodes) else 0  # episodes per batch (the first batch's count)
         out[label] = dict(mean=mean, se=se, n_seeds=len(seeds), per_seed=dict(zip(seeds, map(float, per_seed))),
                           first_episode=int(episodes[-n]) - batch + 1, last_episode=int(episodes[-1]))
     return out
+
+
+def tail_batches(label: str, episodes, last_episodes: int) -> int:
+    """Episode batches of a curve's last ``last_episodes`` episodes; ``ValueError`` unless whole batches fit."""
+    per_batch = int(episodes[0]) if len(episodes) else 0
+    total = int(episodes[-1]) if len(episodes) else 0
+    if last_episodes < 1 or not per_batch or last_episodes % per_batch or last_episodes > total:
+        raise ValueError(f"final episodes: {last_episodes} is not a whole number of {label}'s episode batches "
+                         f"({per_batch} episodes each) between {per_batch} and its {total} episodes")
+    return last_episodes // per_batch
 
 
 def final_table_md(stats: dict[str, dict], caption: str) -> str:

@@ -38,8 +38,10 @@ the default ``maac``.  Config options given on the command line (``--tau``,
 does not use one keeps its default (a line says so), and an option no
 selected method uses is an error.
 
-``--plot-only DIR`` redraws ``curves.png`` and ``final.md`` from
-``DIR/curves.csv``; on a comparison still training (no ``curves.csv`` yet) it
+``--final-episodes N`` adds ``final-last<N>.md``/``.csv``: the same table over
+each method's last N episodes (a window of the user's choice, e.g. one that
+matches a reference run's).  ``--plot-only DIR`` redraws ``curves.png`` and
+``final.md`` from ``DIR/curves.csv``; on a comparison still training (no ``curves.csv`` yet) it
 writes the same outputs for the methods that have finished into
 ``DIR/partial/`` and names the others.  The run-time estimate printed before training is a
 stated constant (:data:`REFERENCE_SECONDS_PER_BATCH`) scaled by each
@@ -360,15 +362,26 @@ def collect_curves(directory, labels=None):
     return Curves.from_rows(rows)
 
 
-def write_outputs(directory, window: int | None = None, log=print) -> dict:
+def write_outputs(directory, window: int | None = None, log=print, final_episodes: int | None = None) -> dict:
     """Writes ``curves.csv`` from the runs, then the figure and tables (:func:`plot_outputs`)."""
     directory = Path(directory)
     path = collect_curves(directory).write(directory / "curves.csv")
     log(f"curves: {path}")
-    return plot_outputs(directory, window, log)
+    return plot_outputs(directory, window, log, final_episodes)
 
 
-def write_partial_outputs(directory, window: int | None = None, log=print) -> dict:
+def check_final_episodes(final_episodes: int | None, runs) -> None:
+    """``ValueError`` (before anything is written or trained) if ``--final-episodes`` cannot be tabulated
+    for every method; ``runs``: ``(label, episodes per batch, episodes)`` of each."""
+    if final_episodes is None:
+        return
+    for label, per_batch, total in runs:
+        if final_episodes < 1 or final_episodes % per_batch or final_episodes > total:
+            raise ValueError(f"--final-episodes {final_episodes} must be a multiple of {label}'s {per_batch} "
+                             f"episodes per batch between {per_batch} and its {total} episodes")
+
+
+def write_partial_outputs(directory, window: int | None = None, log=print, final_episodes: int | None = None) -> dict:
     """For a comparison still training: the outputs of its finished methods in ``DIR/partial/``
     (``comparison.json`` copied there so the figure has its title); the others are named."""
     directory = Path(directory)
@@ -386,7 +399,7 @@ def write_partial_outputs(directory, window: int | None = None, log=print) -> di
     collect_curves(directory, done).write(out / "curves.csv")
     log(f"partial outputs of {len(done)} finished method(s) in {out}; not finished: "
         + (", ".join(f"{k} ({v})" for k, v in status.items() if v != "done") or "none"))
-    return plot_outputs(out, window, log)
+    return plot_outputs(out, window, log, final_episodes)
 
 
 def _title(spec: dict | None, n_episodes: int | None) -> str:
@@ -396,16 +409,19 @@ def _title(spec: dict | None, n_episodes: int | None) -> str:
     return f"{spec['env']}{f' ({sizes})' if sizes else ''}: {spec['n_seeds']} seed(s), {n_episodes} episodes"
 
 
-def plot_outputs(directory, window: int | None = None, log=print) -> dict:
-    """``curves.png``, ``final.md`` and ``final.csv`` from ``directory/curves.csv``; returns the final stats."""
-    import csv
+def plot_outputs(directory, window: int | None = None, log=print, final_episodes: int | None = None) -> dict:
+    """``curves.png``, ``final.md`` and ``final.csv`` from ``directory/curves.csv``; returns the final stats.
 
-    from experiments._analysis import Curves, final_stats, final_table_md, plot_curves, tail_length
+    With ``final_episodes`` the tables of the last that many episodes are written as well, to
+    ``final-last<N>.md`` / ``.csv`` (the last-10 % tables stay as they are).
+    """
+    from experiments._analysis import Curves, final_stats, plot_curves, tail_length
 
     directory = Path(directory)
     if not (directory / "curves.csv").exists():
         raise ValueError(f"{directory} is not a comparison folder (no curves.csv)")
     curves = Curves.read(directory / "curves.csv")
+    window_stats = None if final_episodes is None else final_stats(curves, last_episodes=final_episodes)
     spec = None
     if (directory / "comparison.json").exists():
         spec = load_comparison(directory)
@@ -415,19 +431,31 @@ def plot_outputs(directory, window: int | None = None, log=print) -> dict:
     import matplotlib.pyplot as plt
 
     plt.close(fig)
-    stats = final_stats(curves)
     n_batches = max(len(curves.matrix(lb)[0]) for lb in curves.labels)
-    caption = (f"Final reward of {_title(spec, last)}: per method the mean ± standard error over seeds of "
-               f"each seed's mean reward over the last 10 % of its episodes ({tail_length(n_batches)} of "
-               f"{n_batches} episode batches); reward: per agent the episode return averaged over the "
+    what = f"the last 10 % of its episodes ({tail_length(n_batches)} of {n_batches} episode batches)"
+    stats = _write_final(directory, "final", final_stats(curves), _title(spec, last), what)
+    log(f"figure: {directory / 'curves.png'}\ntable: {directory / 'final.md'}")
+    if window_stats is not None:
+        name = f"final-last{final_episodes}"
+        _write_final(directory, name, window_stats, _title(spec, last), f"its last {final_episodes} episodes")
+        log(f"table: {directory / (name + '.md')}")
+    return stats
+
+
+def _write_final(directory: Path, name: str, stats: dict, title: str, what: str) -> dict:
+    import csv
+
+    from experiments._analysis import final_table_md
+
+    caption = (f"Final reward of {title}: per method the mean ± standard error over seeds of each seed's "
+               f"mean reward over {what}; reward: per agent the episode return averaged over the "
                f"batch's rollouts, averaged over agents.")
-    (directory / "final.md").write_text(final_table_md(stats, caption))
-    with open(directory / "final.csv", "w", newline="") as f:
+    (directory / f"{name}.md").write_text(final_table_md(stats, caption))
+    with open(directory / f"{name}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["method", "mean", "se", "n_seeds", "first_episode", "last_episode"])
         for label, s in stats.items():
             w.writerow([label, repr(s["mean"]), repr(s["se"]), s["n_seeds"], s["first_episode"], s["last_episode"]])
-    log(f"figure: {directory / 'curves.png'}\ntable: {directory / 'final.md'}")
     return stats
 
 
@@ -482,6 +510,10 @@ def main(argv=None) -> int:
     p.add_argument("--variant", action="append", default=[], metavar="METHOD:FIELD=VALUE[,...]",
                    help="an extra curve: METHOD with changed settings, e.g. maac:tau=0.005 (repeatable)")
     add_host_arguments(p, "the comparison goes to OUT/compare/<env>/<time>/")
+    p.add_argument("--final-episodes", type=int, default=None, metavar="N",
+                   help="also tabulate each method's mean reward over its last N episodes (final-last<N>.md/.csv "
+                        "beside final.md's last 10 %%), e.g. 480 for episodes 2,401-2,880 of a 2,880-episode run; "
+                        "a multiple of the episodes per batch")
     to_kwargs = env_options_of(env)(p) if env in ENVS else (lambda a: {})
     add_arguments(p, default_config(env if env in ENVS else "rover_tower"))
     args = p.parse_args(argv)
@@ -492,9 +524,9 @@ def main(argv=None) -> int:
         if args.plot_only:
             folder = Path(args.plot_only)
             if not (folder / "curves.csv").exists() and (folder / "comparison.json").exists():
-                write_partial_outputs(folder, args.smooth)  # a comparison still training
+                write_partial_outputs(folder, args.smooth, final_episodes=args.final_episodes)  # still training
             else:
-                plot_outputs(folder, args.smooth)
+                plot_outputs(folder, args.smooth, final_episodes=args.final_episodes)
             return 0
         explicit = explicit_fields(args)
         if args.resume:
@@ -503,6 +535,9 @@ def main(argv=None) -> int:
             spec = load_comparison(directory)
             if args.env and args.env != spec["env"]:
                 raise ValueError(f"{directory} compares on {spec['env']}, not {args.env}")
+            check_final_episodes(args.final_episodes, [
+                (e["label"], e["config"]["n_rollouts"], explicit.get("n_episodes", e["config"]["n_episodes"]))
+                for e in spec["entries"]])
             if "n_episodes" in explicit:
                 set_n_episodes(directory, explicit["n_episodes"])
         else:
@@ -510,6 +545,8 @@ def main(argv=None) -> int:
                 raise ValueError("--env is required (one of: " + ", ".join(ENVS) + ")")
             entries = entries_from(args.methods or ["all"], args.variant)
             configs = entry_configs(args.env, entries, explicit, to_kwargs(args), log=print)
+            check_final_episodes(args.final_episodes, [(e.label, c.n_rollouts, c.n_episodes)
+                                                       for e, c in zip(entries, configs)])
             options = RunOptions(n_seeds=args.seeds, chunk_batches=args.chunk, checkpoint_every=args.checkpoint_every,
                                  save_buffer=args.save_buffer, tensorboard=bool(args.tensorboard))
             directory = create_comparison(new_comparison_dir(args.out, "compare", args.env), args.env, entries,
@@ -517,7 +554,7 @@ def main(argv=None) -> int:
         print_plan(directory)
         with stop_on_signals():
             train_comparison(directory, progress=not args.no_progress, tensorboard=args.tensorboard)
-        write_outputs(directory, args.smooth)
+        write_outputs(directory, args.smooth, final_episodes=args.final_episodes)
     except ValueError as e:
         p.exit(2, f"error: {e}\n")
     except KeyboardInterrupt:

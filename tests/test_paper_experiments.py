@@ -94,6 +94,26 @@ def test_plot_only_redraws_from_the_csv(comparison, capsys):
     (comparison / "final.md").unlink()
     assert compare.main(["--plot-only", str(comparison)]) == 0
     assert (comparison / "curves.png").exists() and (comparison / "final.md").exists()
+    assert not list(comparison.glob("final-last*"))
+    # --final-episodes: the same table over a window of the user's choice, beside final.md.
+    last10 = (comparison / "final.md").read_text()
+    assert compare.main(["--plot-only", str(comparison), "--final-episodes", "6"]) == 0
+    assert (comparison / "final.md").read_text() == last10
+    text = (comparison / "final-last6.md").read_text()
+    assert "over its last 6 episodes" in text
+    stats = an.final_stats(an.Curves.read(comparison / "curves.csv"), last_episodes=6)
+    for r in an.parse_md_table(text):
+        assert r["episodes averaged"] == "7-12"
+        assert float(r["final reward (mean ± s.e.)"].split(" ± ")[0]) == pytest.approx(stats[r["method"]]["mean"],
+                                                                                       abs=5e-4)
+    with open(comparison / "final-last6.csv", newline="") as f:
+        assert [row["method"] for row in csv.DictReader(f)] == ["maac", "maac_uniform"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        compare.main(["--plot-only", str(comparison), "--final-episodes", "5"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "final episodes: 5 is not a whole number of maac's episode batches" in err
+    assert not (comparison / "final-last5.md").exists()
 
 
 def test_interrupted_comparison_resumed_gives_the_same_curves(comparison, tmp_path, monkeypatch, capsys):
@@ -150,6 +170,8 @@ def test_interrupted_comparison_resumed_gives_the_same_curves(comparison, tmp_pa
      "lists maac(tau=0.001) twice"),
     (["--env", "rover_tower", "--methods", "maac_uniform", "--uniform-attention"], "no compared method uses"),
     (["--methods", "maac"], "--env is required"),
+    (["--env", "rover_tower", "--methods", "maac", "--final-episodes", "30"],
+     "--final-episodes 30 must be a multiple of maac's 12 episodes per batch"),
 ])
 def test_compare_errors_are_one_line(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
@@ -218,6 +240,13 @@ def test_final_stats_hand_worked():
     assert stats["per_seed"] == {0: 2.0, 1: 6.0}
     assert stats["mean"] == 4.0 and stats["se"] == pytest.approx(2.0)
     assert (stats["first_episode"], stats["last_episode"]) == (217, 240)
+    # The last 36 episodes instead: batches 17-19, seed means (-100 + 1 + 3) / 3 and (-100 + 5 + 7) / 3.
+    window = an.final_stats(an.Curves.from_rows(rows), last_episodes=36)["m"]
+    assert window["per_seed"] == pytest.approx({0: -32.0, 1: -88.0 / 3})
+    assert (window["first_episode"], window["last_episode"]) == (205, 240)
+    for bad in (0, 30, 252):  # not whole batches, or more than the run
+        with pytest.raises(ValueError, match=f"final episodes: {bad} is not a whole number"):
+            an.final_stats(an.Curves.from_rows(rows), last_episodes=bad)
 
 
 def test_range_normalisation_hand_worked():
