@@ -7,7 +7,9 @@ collectors per deposit, ``envs_jax.ctc.PRESETS``) and Rover-Tower (4 ... 32
 pairs, 6 landmarks), at the methods' default sizes (batch 1024, a baseline's
 critic matched to MAAC's parameter count on each task), prints and plots:
 
-- trainable parameters (policies + critics, all agents);
+- trainable parameters (policies + critics, all agents) and the critic
+  hidden width (MAAC's 128; a baseline's, matched to MAAC's parameter count
+  at that size, shrinks as its concatenated input grows);
 - GFLOP per update iteration: XLA's cost analysis of the compiled
   ``trainer.update_iteration``;
 - memory: the replay buffer's bytes per transition and its size at the
@@ -59,6 +61,15 @@ def cell_config(method: str, env: str, size: int, buffer_size: int, buffer_dtype
     uses = get_method(method).uses
     over = {k: v for k, v in dict(buffer_size=buffer_size, buffer_dtype=buffer_dtype).items() if k in uses}
     return default_config(env, method=method, env_kwargs=env_kwargs(env, size), **over)
+
+
+def critic_hidden(method: str, env: str, size: int) -> int:
+    """The critic hidden width of a cell: MAAC's 128, a baseline's matched to MAAC's parameter count there."""
+    import envs_jax
+    from maac_jax.methods.sizing import resolve_sizes
+
+    config = cell_config(method, env, size, buffer_size=12_000)
+    return resolve_sizes(config, envs_jax.make(env, **env_kwargs(env, size))).critic_hidden_dim
 
 
 def buffer_sizes(env: str, size: int, transitions: int = PAPER_BUFFER) -> dict:
@@ -125,7 +136,8 @@ def measure_all(args) -> list[dict]:
         for method in methods:
             stopped = None
             for size in sizes:
-                base = dict(env=env, method=method, size=size, **buffer_sizes(env, size))
+                base = dict(env=env, method=method, size=size, critic_hidden=critic_hidden(method, env, size),
+                            **buffer_sizes(env, size))
                 if stopped:
                     rows.append(dict(base, status=f"not tried ({stopped})"))
                     continue
@@ -147,7 +159,8 @@ def _mib(x) -> str:
     return f"{x / 2**20:.0f}"
 
 
-COLUMNS = ("task", "method", "size", "agents", "obs", "params", "critic params", "GFLOP/iter", "s/iter",
+COLUMNS = ("task", "method", "size", "agents", "obs", "params", "critic params", "critic hidden", "GFLOP/iter",
+           "s/iter",
            "s/batch", "B/trans f32", "B/trans bf16", "1e6 buf GiB f32", "1e6 buf GiB bf16", "update temp MiB",
            "chunk peak MiB", "status")
 
@@ -159,7 +172,7 @@ def table_rows(rows: list[dict]) -> list[list[str]]:
         um, pm = r.get("update_memory") or {}, r.get("program_memory") or {}
         out.append([
             r["env"], r["method"], str(r["size"]), str(r["n_agents"]), str(r["obs_dim"]),
-            f"{r['params']:,}" if ok else "-", f"{r['critic_params']:,}" if ok else "-",
+            f"{r['params']:,}" if ok else "-", f"{r['critic_params']:,}" if ok else "-", str(r.get("critic_hidden", "-")),
             f"{r['gflop']:.2f}" if ok else "-", f"{r['iter_s']:.4f}" if ok else "-",
             f"{r['batch_s']:.2f}" if ok else "-",
             f"{r['bytes_per_transition_float32']:,.0f}", f"{r['bytes_per_transition_bfloat16']:,.0f}",

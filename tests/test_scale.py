@@ -223,4 +223,15 @@ def test_scaling_benchmark_reports_what_it_cannot_run(tmp_path, capsys):
     rows = json.loads((tmp_path / "scaling.json").read_text())["rows"]
     assert [(r["size"], r["status"]) for r in rows] == [(2, "timeout (> 0.5 s)"), (4, "not tried (size 2 timeout)")]
     assert rows[1]["bytes_per_transition_bfloat16"] < 0.6 * rows[1]["bytes_per_transition_float32"]
+    assert [r["critic_hidden"] for r in rows] == [128, 128]
     assert (tmp_path / "scaling.png").exists()
+
+
+def test_the_matched_concatenating_critic_narrows_as_agents_grow():
+    """At MAAC's parameter count, MADDPG+SAC's critic (one input of every agent's observation and action)
+    gets narrower with every agent; MAAC's per-agent encoders keep their width."""
+    from benchmarks import scaling
+
+    widths = [scaling.critic_hidden("maddpg_sac", "ctc", n) for n in (4, 8, 16)]
+    assert widths[0] > widths[1] > widths[2] > 0
+    assert {scaling.critic_hidden("maac", "ctc", n) for n in (4, 16)} == {128}
