@@ -310,8 +310,17 @@ def _truncate_metrics(path: Path, batches_done: int) -> None:
     os.replace(tmp, path)
 
 
-@functools.lru_cache(maxsize=8)
 def _compiled(config: MAACConfig, n_seeds: int, n_devices: int = 1):
+    """Trainer and jitted entry points, shared by runs of the same maths (see :func:`_build`).
+
+    The cache key is always the three values, so ``_compiled(c, 2)`` and
+    ``_compiled(c, 2, 1)`` share one compiled program.
+    """
+    return _build(config, int(n_seeds), int(n_devices))
+
+
+@functools.lru_cache(maxsize=8)
+def _build(config: MAACConfig, n_seeds: int, n_devices: int):
     """Trainer and jitted entry points, shared by runs of the same maths.
 
     The chunk functions do not depend on ``n_episodes``, so the cache key

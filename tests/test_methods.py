@@ -110,7 +110,7 @@ def vmapped(setup):
 
     trainer, _ = setup
     config = trainer.config
-    _, init, chunk, place = _compiled(config.replace(n_episodes=config.n_rollouts), 2, 1)  # the runs' cache key
+    _, init, chunk, place = _compiled(config.replace(n_episodes=config.n_rollouts), 2)
     state, parts = place(init(place(seed_keys(config.seed, 2)))), []  # as Run places them
     for b in range(config.n_batches):
         state, m = chunk(state, b, 0, 1)
@@ -153,13 +153,14 @@ def test_vmapped_chunks_equal_separate_unchunked_runs(setup, vmapped):
 def test_interrupted_and_resumed_host_loop_equals_the_uninterrupted_chunks(setup, vmapped, tmp_path):
     """The host loop stopped by Ctrl-C after three batches (periodic checkpoint at 2, emergency one at 3),
     resumed from its orbax checkpoint, ends in the uninterrupted chunks' state and metrics, bit for bit."""
-    from maac_jax.runner import Run, RunOptions, metric_rows
+    from maac_jax.runner import Run, RunOptions, _compiled, metric_rows
 
     trainer, _ = setup
     config = trainer.config
     both, m_both = vmapped
     run = Run.create(config, RunOptions(n_seeds=2, chunk_batches=1, checkpoint_every=2, progress=False,
                                         plot=False), tmp_path / "run")
+    assert run._chunk is _compiled(config.replace(n_episodes=config.n_rollouts), 2)[2]  # one program, not two
     original, calls = run._chunk_fn, {"n": 0}
 
     def chunk_fn(n):
