@@ -154,6 +154,7 @@ def test_interrupted_and_resumed_host_loop_equals_the_uninterrupted_chunks(setup
     """The host loop stopped by Ctrl-C after three batches (periodic checkpoint at 2, emergency one at 3),
     resumed from its orbax checkpoint, ends in the uninterrupted chunks' state and metrics, bit for bit."""
     from maac_jax.runner import Run, RunOptions, _compiled, metric_rows
+    from test_checkpoint import interrupt_after  # pytest puts tests/ on sys.path
 
     trainer, _ = setup
     config = trainer.config
@@ -161,20 +162,7 @@ def test_interrupted_and_resumed_host_loop_equals_the_uninterrupted_chunks(setup
     run = Run.create(config, RunOptions(n_seeds=2, chunk_batches=1, checkpoint_every=2, progress=False,
                                         plot=False), tmp_path / "run")
     assert run._chunk is _compiled(config.replace(n_episodes=config.n_rollouts), 2)[2]  # one program, not two
-    original, calls = run._chunk_fn, {"n": 0}
-
-    def chunk_fn(n):
-        fn = original(n)
-
-        def wrapped(*args):
-            if calls["n"] == 3:
-                raise KeyboardInterrupt
-            calls["n"] += 1
-            return fn(*args)
-
-        return wrapped
-
-    run._chunk_fn = chunk_fn
+    interrupt_after(run, 3)
     with pytest.raises(KeyboardInterrupt):
         run.train()
     resumed = Run.resume(tmp_path / "run")
