@@ -73,6 +73,18 @@ def test_interrupted_and_resumed_run_is_bit_identical(tmp_path, uninterrupted):
     assert sorted(a) == sorted(b) and len(a) == 2 * 9
 
 
+def test_the_chunk_size_does_not_change_the_run(tmp_path, uninterrupted):
+    """One-batch chunks (tests/test_methods.py's program: these sizes but the length) against chunks of
+    three, bit for bit: chunking is only where the host loop looks in."""
+    run = Run.create(CFG, options(chunk_batches=1, checkpoint_every=0), tmp_path / "run")
+    run.train()
+    assert same(run.state, uninterrupted.state)
+    with open(run.metrics_path) as f, open(uninterrupted.metrics_path) as g:
+        a = sorted(tuple(v for k, v in r.items() if k != "wall_time") for r in csv.DictReader(f))
+        b = sorted(tuple(v for k, v in r.items() if k != "wall_time") for r in csv.DictReader(g))
+    assert a == b and len(a) == 2 * 9
+
+
 def test_resume_extends_a_finished_run(tmp_path, uninterrupted):
     short = Run.create(CFG.replace(n_episodes=3 * 6), options(), tmp_path / "run")
     short.train()
