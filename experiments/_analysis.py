@@ -165,11 +165,16 @@ def final_stats(curves: Curves, fraction: float = FINAL_FRACTION, last_episodes:
     return out
 
 
+def whole_batches(last_episodes: int, per_batch: int, total: int) -> bool:
+    """Whether the last ``last_episodes`` of a run of ``total`` episodes are whole batches of ``per_batch``."""
+    return per_batch > 0 and 1 <= last_episodes <= total and last_episodes % per_batch == 0
+
+
 def tail_batches(label: str, episodes, last_episodes: int) -> int:
     """Episode batches of a curve's last ``last_episodes`` episodes; ``ValueError`` unless whole batches fit."""
     per_batch = int(episodes[0]) if len(episodes) else 0
     total = int(episodes[-1]) if len(episodes) else 0
-    if last_episodes < 1 or not per_batch or last_episodes % per_batch or last_episodes > total:
+    if not whole_batches(last_episodes, per_batch, total):
         raise ValueError(f"final episodes: {last_episodes} is not a whole number of {label}'s episode batches "
                          f"({per_batch} episodes each) between {per_batch} and its {total} episodes")
     return last_episodes // per_batch

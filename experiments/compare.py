@@ -373,10 +373,12 @@ def write_outputs(directory, window: int | None = None, log=print, final_episode
 def check_final_episodes(final_episodes: int | None, runs) -> None:
     """``ValueError`` (before anything is written or trained) if ``--final-episodes`` cannot be tabulated
     for every method; ``runs``: ``(label, episodes per batch, episodes)`` of each."""
+    from experiments._analysis import whole_batches
+
     if final_episodes is None:
         return
     for label, per_batch, total in runs:
-        if final_episodes < 1 or final_episodes % per_batch or final_episodes > total:
+        if not whole_batches(final_episodes, per_batch, total):
             raise ValueError(f"--final-episodes {final_episodes} must be a multiple of {label}'s {per_batch} "
                              f"episodes per batch between {per_batch} and its {total} episodes")
 

@@ -21,6 +21,7 @@ SCRIPT = r"""
 import json, sys
 import jax, numpy as np
 sys.path.insert(0, sys.argv[2])
+from test_checkpoint import interrupt_after
 from test_methods import tiny_config
 from maac_jax.runner import Run, RunOptions
 
@@ -38,17 +39,7 @@ out["max_diff"] = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray
                       for a, b in zip(jax.tree.leaves(runs[1].state), jax.tree.leaves(runs[4].state)))
 # Interrupted after the first chunk (its checkpoint), resumed: bit-identical to the uninterrupted sharded run.
 part = Run.create(config, RunOptions(devices=4, **opts), f"{sys.argv[1]}/part")
-original = part._chunk_fn
-calls = {"n": 0}
-def chunk_fn(n):
-    fn = original(n)
-    def wrapped(*args):
-        if calls["n"] == 1:
-            raise KeyboardInterrupt
-        calls["n"] += 1
-        return fn(*args)
-    return wrapped
-part._chunk_fn = chunk_fn
+interrupt_after(part, 1)
 try:
     part.train()
 except KeyboardInterrupt:
