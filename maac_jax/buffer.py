@@ -39,11 +39,27 @@ accurate over millions of updates.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from maac_jax.losses import Batch
+
+class Batch(NamedTuple):
+    """A sample of transitions.
+
+    Attributes:
+      obs: ``[B, A, D]``.
+      action: ``[B, A]`` int.
+      reward: ``[B, A]`` (already standardised when the config says so).
+      next_obs: ``[B, A, D]``.
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
 
 
 OBS_DTYPES = ("float32", "bfloat16", "float16")

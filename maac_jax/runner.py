@@ -36,15 +36,19 @@ import numpy as np
 
 from maac_jax.buffer import check_fits
 from maac_jax.checkpoint import Checkpointer, CheckpointError
-from maac_jax.config import MAACConfig
+from maac_jax.config import TrainConfig
+from maac_jax.methods import config_from_dict
+from maac_jax.methods.sizing import resolve_sizes
 from maac_jax.train import make_train, seed_keys
 
 
 @dataclasses.dataclass(frozen=True)
 class RunOptions:
-    """Host-side options of a run (not part of the training maths).
+    """Host-side options of a run (not part of the training maths, nor of the compiled program).
 
     Attributes:
+      n_episodes: total episodes over all rollouts (rounded down to a
+        multiple of the config's ``n_rollouts``).
       n_seeds: seeds trained in one vmapped program.
       out_dir: runs are written under ``out_dir/<env>/<time>/``.
       chunk_batches: episode batches per compiled call (progress granularity).
@@ -61,6 +65,7 @@ class RunOptions:
         seeds with no communication (``shard_map`` over a ``seeds`` mesh axis).
     """
 
+    n_episodes: int = 50_000
     n_seeds: int = 1
     out_dir: str = "runs"
     chunk_batches: int = 10
@@ -77,7 +82,7 @@ class RunOptions:
             from maac_jax.tensorboard import check_available
 
             check_available()
-        for name in ("n_seeds", "chunk_batches", "keep_checkpoints"):
+        for name in ("n_episodes", "n_seeds", "chunk_batches", "keep_checkpoints"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -87,6 +92,10 @@ class RunOptions:
         if isinstance(self.devices, bool) or not isinstance(self.devices, int) or self.devices < 0:
             raise ValueError(f"devices must be a non-negative integer (0: all), got {self.devices!r}")
         self.n_devices()  # validates the seed count against it
+
+    def n_batches(self, config: TrainConfig) -> int:
+        """Episode batches (one episode in each rollout) of the whole run."""
+        return self.n_episodes // config.n_rollouts
 
     def n_devices(self) -> int:
         """The local devices the seeds are sharded over; ``ValueError`` if the seeds do not divide."""
@@ -216,7 +225,7 @@ def metric_columns(n_agents: int, metric_shapes: dict, metric_names=None) -> lis
     return cols
 
 
-def metric_rows(metrics: dict, first_batch: int, config: MAACConfig, seeds: list[int], wall: float,
+def metric_rows(metrics: dict, first_batch: int, config: TrainConfig, seeds: list[int], wall: float,
                 metric_names=None) -> list[dict]:
     """Flattens ``[S, n, ...]`` seed-batched chunk metrics into CSV rows."""
     m = jax.tree.map(np.asarray, metrics)
@@ -310,7 +319,7 @@ def _truncate_metrics(path: Path, batches_done: int) -> None:
     os.replace(tmp, path)
 
 
-def _compiled(config: MAACConfig, n_seeds: int, n_devices: int = 1):
+def _compiled(config: TrainConfig, n_seeds: int, n_devices: int = 1):
     """Trainer and jitted entry points, shared by runs of the same maths (see :func:`_build`).
 
     The cache key is always the three values, so ``_compiled(c, 2)`` and
@@ -320,11 +329,11 @@ def _compiled(config: MAACConfig, n_seeds: int, n_devices: int = 1):
 
 
 @functools.lru_cache(maxsize=8)
-def _build(config: MAACConfig, n_seeds: int, n_devices: int):
+def _build(config: TrainConfig, n_seeds: int, n_devices: int):
     """Trainer and jitted entry points, shared by runs of the same maths.
 
-    The chunk functions do not depend on ``n_episodes``, so the cache key
-    drops it: resuming or extending a run reuses the compiled program.  With
+    The chunk functions do not depend on the run length, so resuming or
+    extending a run reuses the compiled program.  With
     ``n_devices > 1`` the seed axis is sharded over a ``seeds`` mesh of that
     many local devices and each device runs the vmapped program on its own
     seeds (``shard_map``: no communication between seeds, as without it).
@@ -356,24 +365,21 @@ def _build(config: MAACConfig, n_seeds: int, n_devices: int):
             lambda tree: jax.device_put(tree, sharding))
 
 
-def validate_run(config: MAACConfig, options: RunOptions) -> None:
+def validate_run(config: TrainConfig, options: RunOptions) -> None:
     """Builds the trainer (cached) so that configuration problems raise ``ValueError`` before anything is written."""
-    _compiled(config.replace(n_episodes=config.n_rollouts), options.n_seeds, options.n_devices())
+    if options.n_episodes < config.n_rollouts:
+        raise ValueError(f"n_episodes ({options.n_episodes}) must be at least n_rollouts ({config.n_rollouts})")
+    _compiled(resolve_sizes(config), options.n_seeds, options.n_devices())
 
 
 class Run:
     """A training run in a folder: fresh (:meth:`create`) or resumed (:meth:`resume`)."""
 
-    def __init__(self, run_dir: Path, config: MAACConfig, options: RunOptions):
+    def __init__(self, run_dir: Path, config: TrainConfig, options: RunOptions):
         self.run_dir = Path(run_dir)
-        self.config = config
+        self.config = config = resolve_sizes(config)  # config.json records the critic size trained
         self.options = options
-        key = config.replace(n_episodes=config.n_rollouts)
-        trainer, self._init, self._chunk, self._place = _compiled(key, options.n_seeds, options.n_devices())
-        # The cached trainer was built for a 1-batch config (the cache key):
-        # give it this run's config and a ``train`` of this run's length.
-        self.trainer = trainer._replace(
-            config=config, train=lambda k, t=trainer: t.run(t.init(k), 0, config.n_batches))
+        self.trainer, self._init, self._chunk, self._place = _compiled(config, options.n_seeds, options.n_devices())
         _check_memory(self.trainer.buffer, options.n_seeds)
         self.seeds = [config.seed + i for i in range(options.n_seeds)]
         self.checkpointer = Checkpointer(self.run_dir / "checkpoints", max_to_keep=options.keep_checkpoints)
@@ -388,14 +394,14 @@ class Run:
 
     # -- construction -----------------------------------------------------------
     @classmethod
-    def create(cls, config: MAACConfig, options: RunOptions, run_dir: Path | None = None) -> "Run":
+    def create(cls, config: TrainConfig, options: RunOptions, run_dir: Path | None = None) -> "Run":
         """A new run; builds (and so validates) the trainer before creating the folder.
 
         Configuration problems raise ``ValueError`` here, before anything is
         written; the initial state is computed by :meth:`train`.
         """
         validate_run(config, options)
-        run_dir = Path(run_dir) if run_dir is not None else new_run_dir(options.out_dir, config.env, config.method)
+        run_dir = Path(run_dir) if run_dir is not None else new_run_dir(options.out_dir, config.env, config.method.name)
         run_dir.mkdir(parents=True, exist_ok=True)
         run = cls(run_dir, config, options)
         run.write_config()
@@ -426,8 +432,6 @@ class Run:
         refused = sorted(set(overrides) - set(RESUMABLE))
         if refused:
             raise ValueError(f"cannot change {', '.join(refused)} when resuming (allowed: {', '.join(RESUMABLE)})")
-        if "n_episodes" in overrides:
-            config = config.replace(n_episodes=overrides.pop("n_episodes"))
         options = dataclasses.replace(options, **overrides)
         run = cls(run_dir, config, options)
         run.checkpointer.remove_unfinished()
@@ -436,7 +440,7 @@ class Run:
         # Shapes only: nothing of the size of the buffer is allocated before the restore.
         like = jax.eval_shape(jax.vmap(run.trainer.init), seed_keys(config.seed, options.n_seeds))
         state, meta = run.checkpointer.restore(
-            like, expect_meta=dict(config=_maths_as_saved(config, run.checkpointer), n_seeds=options.n_seeds),
+            like, expect_meta=dict(config=config.to_dict(), n_seeds=options.n_seeds),
             fresh_buffer=lambda: _fresh_buffers(run.trainer.buffer, options.n_seeds))
         run.state = run._place(state)
         run.batches_done = int(meta["batches_done"])
@@ -454,7 +458,7 @@ class Run:
         return lambda state, first, start: self._chunk(state, first, start, n)
 
     def save(self) -> None:
-        meta = dict(config=_maths(self.config), n_seeds=self.options.n_seeds, seeds=self.seeds,
+        meta = dict(config=self.config.to_dict(), n_seeds=self.options.n_seeds, seeds=self.seeds,
                     batches_done=self.batches_done, buffer_start=self.buffer_start,
                     diverged={str(s): d for s, d in self.diverged.items()},
                     episodes_done=self.batches_done * self.config.n_rollouts)
@@ -469,7 +473,7 @@ class Run:
         self.checkpointer.remove_unfinished()
 
     def train(self) -> Path:
-        """Runs (or continues) training to ``config.n_batches``; returns the run folder.
+        """Runs (or continues) training to ``options.n_batches(config)``; returns the run folder.
 
         Raises :class:`RunInterrupted` after checkpointing if a stop was
         requested (Ctrl-C / SIGTERM, see :func:`stop_on_signals`).
@@ -482,7 +486,7 @@ class Run:
 
     def _train(self) -> Path:
         cfg, opt = self.config, self.options
-        total = cfg.n_batches
+        total = opt.n_batches(cfg)
         progress = Progress(total * cfg.n_rollouts, opt.progress)
         start_batches = self.batches_done
         last_saved = self.batches_done if self.checkpointer.latest_step() == self.batches_done else None
@@ -541,7 +545,7 @@ class Run:
             from maac_jax.plotting import plot_learning_curve
 
             plot_learning_curve(self.metrics_path, self.run_dir / "learning_curve.png",
-                                title=f"{cfg.method} on {cfg.env} ({opt.n_seeds} seed(s))")
+                                title=f"{cfg.method.name} on {cfg.env} ({opt.n_seeds} seed(s))")
         return self.run_dir
 
     def _tensorboard(self, first_batch: int):
@@ -633,7 +637,7 @@ def _committed(tree):
     return jax.device_put(tree, jax.local_devices()[0])
 
 
-def read_run_config(run_dir) -> tuple[MAACConfig, RunOptions]:
+def read_run_config(run_dir) -> tuple[TrainConfig, RunOptions]:
     """The config and host options saved in ``run_dir/config.json``.
 
     Raises :class:`CheckpointError` with one line naming the path and what is
@@ -657,8 +661,13 @@ def read_run_config(run_dir) -> tuple[MAACConfig, RunOptions]:
     if not (isinstance(saved, dict) and isinstance(saved.get("config"), dict)
             and isinstance(saved.get("options"), dict)):
         raise CheckpointError(f"{path} is not a run configuration (expected an object with 'config' and 'options')")
+    if not isinstance(saved["config"].get("method"), dict):
+        raise CheckpointError(
+            f"{path} was written before each method had its own config (one flat config with "
+            f"method {saved['config'].get('method')!r}); this version cannot resume it: continue it with "
+            "maac-jax at commit be1d120 or earlier (its metrics.csv and plots stay readable)")
     try:
-        return MAACConfig.from_dict(saved["config"]), RunOptions(**saved["options"])
+        return config_from_dict(saved["config"]), RunOptions(**saved["options"])
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path} holds an invalid configuration ({e})") from None
 
@@ -669,26 +678,3 @@ def _alive(state) -> bool:
         return not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(state))
     except Exception:  # pragma: no cover
         return False
-
-
-def _maths_as_saved(config: MAACConfig, checkpointer) -> dict:
-    """:func:`_maths` without the fields a checkpoint from before they existed lacks.
-
-    A field added to the config later (``method``, ``buffer_dtype``, ...) has
-    the default that reproduces the older behaviour; if the run still has that
-    default, a checkpoint without the field matches.
-    """
-    maths = _maths(config)
-    try:
-        saved = checkpointer.read_meta()[1].get("config") or {}
-    except CheckpointError:
-        return maths  # restore reports it
-    defaults = {f.name: f.default for f in dataclasses.fields(MAACConfig)}
-    return {k: v for k, v in maths.items() if k in saved or v != defaults.get(k, object())}
-
-
-def _maths(config: MAACConfig) -> dict:
-    """The config fields that define the training maths (everything but the length)."""
-    d = config.to_dict()
-    d.pop("n_episodes")
-    return d

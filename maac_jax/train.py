@@ -11,10 +11,11 @@ learner from :mod:`maac_jax.methods`, buffer layout) and returns a
   ``first_batch`` is the index of the first batch of the chunk (the schedule
   depends on it); pass it unbatched (``in_axes=None``) when vmapping over
   seeds so the update ``cond`` stays a real branch.
-- ``train(key) -> (state, metrics)``: the whole run, ``init`` then ``run``.
+- ``train(key, n_batches) -> (state, metrics)``: a whole run of ``n_batches``
+  episode batches, ``init`` then ``run``.
 
-``jax.jit(jax.vmap(trainer.train))(keys)`` trains several seeds in one
-compiled program.  The host drives ``run`` in chunks to show progress, write
+``jax.jit(jax.vmap(functools.partial(trainer.train, n_batches=n)))(keys)``
+trains several seeds in one compiled program.  The host drives ``run`` in chunks to show progress, write
 metrics and save checkpoints; chunking does not change the result.
 
 The schedule of the off-policy methods is the reference's: after every
@@ -31,18 +32,14 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 
-import envs_jax
 from maac_jax.buffer import BufferState, ReplayBuffer, check_buffer_fits
-from maac_jax.config import MAACConfig
-from maac_jax.methods import Data, get_method
-from maac_jax.methods.base import LEARNER_FIELDS, zeros_like_shapes
-from maac_jax.methods.sac import scale_shared  # noqa: F401  (re-exported)
+from maac_jax.config import TrainConfig
+from maac_jax.environment import make_env
+from maac_jax.methods import Data, Learner, get_method
+from maac_jax.methods.base import zeros_like_shapes
 from maac_jax.methods.sizing import resolve_sizes
-from maac_jax.optim import (global_norm, per_agent_clip, per_agent_norm, soft_update,  # noqa: F401
-                            torch_clip_by_global_norm)
 
 
 @struct.dataclass
@@ -50,13 +47,9 @@ class TrainState:
     """Everything a run needs to continue.
 
     Attributes:
-      policy_params / policy_stats: stacked policy weights and running
-        batch-norm statistics (``[A, D]`` mean and var).
-      target_policy_params / target_policy_stats: target policies (``None``
-        for a method without them).
-      critic_params / target_critic_params: the method's critic(s) and target.
-      policy_opt / critic_opt: optimiser states.
-      extra: the method's own state (e.g. COMA's critic update counter), or ``None``.
+      learner: the method's state, a pytree of its own design (weights,
+        targets, optimiser states, counters; e.g.
+        :class:`~maac_jax.methods.sac.SACState`).
       buffer: replay buffer contents.
       env_state: ``[R]``-batched environment states (with time limit).
       obs: ``[R, A, D]`` observation each rollout acts on next.
@@ -65,15 +58,7 @@ class TrainState:
       n_updates: update iterations done.
     """
 
-    policy_params: Any
-    policy_stats: Any
-    target_policy_params: Any
-    target_policy_stats: Any
-    critic_params: Any
-    target_critic_params: Any
-    policy_opt: Any
-    critic_opt: Any
-    extra: Any
+    learner: Any
     buffer: BufferState
     env_state: Any
     obs: jax.Array
@@ -92,37 +77,31 @@ class Trainer(NamedTuple):
     update metrics, are all finite).
     """
 
-    config: MAACConfig
+    config: TrainConfig
     env: Any
-    policy: Any
-    critic: Any
     buffer: ReplayBuffer
     init: Callable
     run: Callable
     train: Callable
     act: Callable
     update_iteration: Callable
-    learner: Any
+    learner: Learner
     metric_names: tuple
     metric_shapes: dict
-    critic_tx: optax.GradientTransformation  # the optimiser chains update_iteration applies
-    policy_tx: optax.GradientTransformation
 
 
-def make_env(config: MAACConfig):
-    env = envs_jax.make(config.env, **config.env_params)
-    if len(set(env.n_actions)) != 1:  # pragma: no cover - all our envs have 5 actions
-        raise ValueError("all agents must have the same number of actions")
-    return envs_jax.TimeLimit(env)
+def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True) -> Trainer:
+    """Builds the pure training functions for ``config`` (see module docstring).
 
-
-def make_train(config: MAACConfig, n_seeds: int = 1, check_memory: bool = True) -> Trainer:
-    """Builds the pure training functions for ``config`` (see module docstring)."""
+    An automatic critic size (``critic_hidden_dim = 0``) is resolved first;
+    ``trainer.config`` is the resolved config.
+    """
+    config = resolve_sizes(config)
     env = make_env(config)
     n_agents, obs_dim = env.n_agents, env.max_obs_dim
     if n_agents < 2:
         raise ValueError(f"the multi-agent methods need at least 2 agents, the environment has {n_agents}")
-    learner = get_method(config.method).build(resolve_sizes(config, env), env)
+    learner = get_method(config.method.name).build(config, env)
     rollouts, length = config.n_rollouts, config.episode_length
     env_params = env.default_params.replace(max_steps=length)
     # An on-policy method keeps exactly the episode batch it learns from.
@@ -130,55 +109,54 @@ def make_train(config: MAACConfig, n_seeds: int = 1, check_memory: bool = True) 
     buffer = ReplayBuffer(steps, rollouts, n_agents, obs_dim, length, config.buffer_dtype)
     if check_memory:
         check_buffer_fits(buffer, n_seeds)
-    explore = learner.act_exploration or (lambda pp, ps, obs, key, step: learner.act(pp, ps, obs, key))
 
     def init(key: jax.Array) -> TrainState:
-        k_policy, k_critic, k_env, k_run = jax.random.split(key, 4)
+        k_learner_a, k_learner_b, k_env, k_run = jax.random.split(key, 4)
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, rollouts), env_params)
-        return TrainState(**learner.init(k_policy, k_critic), buffer=buffer.init(), env_state=env_state, obs=obs, key=k_run,
-                          step=jnp.zeros((), jnp.int32), n_updates=jnp.zeros((), jnp.int32))
+        return TrainState(learner=learner.init(k_learner_a, k_learner_b), buffer=buffer.init(), env_state=env_state,
+                          obs=obs, key=k_run, step=jnp.zeros((), jnp.int32), n_updates=jnp.zeros((), jnp.int32))
 
-    def update_iteration(state: TrainState, k, key, buffer_start=0):
-        """One of the method's update iterations on the buffer as of step ``k``."""
-        data = Data(buffer, state.buffer, k, buffer_start, config.normalize_rewards)
-        new, metrics = learner.update_iteration(state, data, key)
-        changed = {f: getattr(new, f) for f in LEARNER_FIELDS}
-        return state.replace(**changed, n_updates=state.n_updates + 1), metrics
+    def update_iteration(state: TrainState, step_index, key, buffer_start=0):
+        """One of the method's update iterations on the buffer as of environment step ``step_index``."""
+        data = Data(buffer, state.buffer, step_index, buffer_start, config.normalize_rewards)
+        learner_state, metrics = learner.update_iteration(state.learner, data, key)
+        return state.replace(learner=learner_state, n_updates=state.n_updates + 1), metrics
 
-    def update_round(state: TrainState, k, buffer_start=0):
+    def update_round(state: TrainState, step_index, buffer_start=0):
         key, sub = jax.random.split(state.key)
         state = state.replace(key=key)
         state, metrics = jax.lax.scan(
-            lambda s, kk: update_iteration(s, k, kk, buffer_start), state, jax.random.split(sub, config.num_updates))
+            lambda s, key: update_iteration(s, step_index, key, buffer_start), state,
+            jax.random.split(sub, config.num_updates))
         return state, jax.tree.map(lambda m: jnp.sum(m, axis=0), metrics)
 
     metric_shapes = jax.eval_shape(lambda: update_round(init(jax.random.PRNGKey(0)), 0)[1])
     if set(metric_shapes) != set(learner.metric_names):  # pragma: no cover - a method's bookkeeping bug
-        raise ValueError(f"{config.method}: metrics {sorted(metric_shapes)} != metric_names {learner.metric_names}")
+        raise ValueError(f"{config.method.name}: metrics {sorted(metric_shapes)} != metric_names {learner.metric_names}")
 
-    def round_due(k, buffer_start):
+    def round_due(step_index, buffer_start):
         if learner.on_policy:
-            return (k % length) == length - 1
-        t = (k + 1) * rollouts
-        return (buffer.size(k, buffer_start) >= config.batch_size) & (t % config.steps_per_update < rollouts)
+            return (step_index % length) == length - 1
+        t = (step_index + 1) * rollouts
+        return (buffer.size(step_index, buffer_start) >= config.batch_size) & (t % config.steps_per_update < rollouts)
 
-    def env_step(state: TrainState, k, buffer_start):
+    def env_step(state: TrainState, step_index, buffer_start):
         key, k_act, k_env = jax.random.split(state.key, 3)
-        actions = explore(state.policy_params, state.policy_stats, state.obs, k_act, k)
+        actions = learner.act(state.learner, state.obs, k_act, True, step_index)
         obs, env_state, reward, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, rollouts), state.env_state, actions, env_params)
-        buf = buffer.add(state.buffer, k, state.obs, actions, reward, info["next_obs"], buffer_start)
+        buf = buffer.add(state.buffer, step_index, state.obs, actions, reward, info["next_obs"], buffer_start)
         state = state.replace(buffer=buf, env_state=env_state, obs=obs, key=key, step=state.step + 1)
-        do_update = round_due(k, buffer_start)
+        do_update = round_due(step_index, buffer_start)
         state, sums = jax.lax.cond(
-            do_update, lambda s: update_round(s, k, buffer_start),
+            do_update, lambda s: update_round(s, step_index, buffer_start),
             lambda s: (s, zeros_like_shapes(metric_shapes)), state)
         count = jnp.where(do_update, config.num_updates, 0)
         return state, (reward, sums, count)
 
     def episode_batch(state: TrainState, b, buffer_start):
-        ks = b * length + jnp.arange(length, dtype=jnp.int32)
-        state, (rewards, sums, counts) = jax.lax.scan(lambda s, k: env_step(s, k, buffer_start), state, ks)
+        steps = b * length + jnp.arange(length, dtype=jnp.int32)
+        state, (rewards, sums, counts) = jax.lax.scan(lambda s, t: env_step(s, t, buffer_start), state, steps)
         n = jnp.sum(counts)
         means = jax.tree.map(lambda m: jnp.where(n > 0, jnp.sum(m, axis=0) / jnp.maximum(n, 1), jnp.nan), sums)
         # One reduction per batch: the host loop stops a seed whose losses, gradient
@@ -200,20 +178,17 @@ def make_train(config: MAACConfig, n_seeds: int = 1, check_memory: bool = True) 
         buffer_start = jnp.asarray(buffer_start, jnp.int32)
         return jax.lax.scan(lambda s, b: episode_batch(s, b, buffer_start), state, bs)
 
-    def train(key: jax.Array):
-        return run(init(key), 0, config.n_batches)
+    def train(key: jax.Array, n_batches: int):
+        return run(init(key), 0, n_batches)
 
-    return Trainer(config=config, env=env, policy=learner.policy, critic=learner.critic, buffer=buffer, init=init,
-                   run=run, train=train, act=learner.act, update_iteration=update_iteration, learner=learner,
-                   metric_names=learner.metric_names,
-                   metric_shapes={k: tuple(v.shape) for k, v in metric_shapes.items()},
-                   critic_tx=learner.optimizers["critic"], policy_tx=learner.optimizers["policy"])
+    return Trainer(config=config, env=env, buffer=buffer, init=init, run=run, train=train, act=learner.act,
+                   update_iteration=update_iteration, learner=learner, metric_names=learner.metric_names,
+                   metric_shapes={name: tuple(v.shape) for name, v in metric_shapes.items()})
 
 
 def learner_is_finite(state: TrainState) -> jax.Array:
-    """Whether every floating-point leaf of the learner fields (weights, targets, optimiser states) is finite."""
-    leaves = [x for f in LEARNER_FIELDS for x in jax.tree.leaves(getattr(state, f))
-              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
+    """Whether every floating-point leaf of the method's state (weights, targets, optimiser states) is finite."""
+    leaves = [x for x in jax.tree.leaves(state.learner) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 

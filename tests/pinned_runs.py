@@ -61,15 +61,13 @@ def read_rows(path) -> list[dict]:
 def tiny_run(method: str, run_dir: Path):
     """Trains the pinned tiny run of ``method`` in ``run_dir``; returns ``(rows, final state)``."""
     from maac_jax import default_config
-    from maac_jax.config import COMMON_FIELDS
     from maac_jax.methods import get_method
     from maac_jax.runner import Run, RunOptions
 
-    uses = get_method(method).uses | set(COMMON_FIELDS)
-    config = default_config("rover_tower", method=method, n_episodes=N_EPISODES,
-                            **{k: v for k, v in TINY.items() if k in uses})
-    run = Run.create(config, RunOptions(n_seeds=N_SEEDS, chunk_batches=1, checkpoint_every=0, progress=False,
-                                        plot=False), run_dir)
+    uses = get_method(method).uses
+    config = default_config("rover_tower", method=method, **{k: v for k, v in TINY.items() if k in uses})
+    run = Run.create(config, RunOptions(n_episodes=N_EPISODES, n_seeds=N_SEEDS, chunk_batches=1, checkpoint_every=0,
+                                        progress=False, plot=False), run_dir)
     run.train()
     return read_rows(run_dir / "metrics.csv"), run.state
 

@@ -1,14 +1,15 @@
 """The registry of training methods: MAAC and the paper's baselines.
 
-Each entry is a :class:`~maac_jax.methods.base.MethodSpec`; adding a method
-is one module with its ``build`` and one entry here.
+Each entry is a :class:`~maac_jax.methods.base.MethodSpec` naming the
+method's config class and its ``build``; adding a method is one module (its
+config, state, networks, losses and ``build``) and one :func:`register`
+line here.
 """
 from __future__ import annotations
 
+from maac_jax.config import ENV_DEFAULTS, ENVS, TrainConfig
+from maac_jax.methods import coma, critics, maac, maddpg
 from maac_jax.methods.base import Data, Learner, MethodSpec
-from maac_jax.methods import coma, critics, maddpg, sac
-
-_ATTENTION = frozenset({"attend_heads", "attend_reg"})
 
 METHODS: dict[str, MethodSpec] = {}
 
@@ -17,29 +18,19 @@ def register(spec: MethodSpec) -> None:
     METHODS[spec.name] = spec
 
 
-register(MethodSpec(
-    name="maac", description="MAAC: attention critic, multi-agent advantage, soft actor-critic",
-    uses=sac.SAC_FIELDS | _ATTENTION | {"uniform_attention"}, defaults={}, build=sac.build_maac))
-register(MethodSpec(
-    name="maac_uniform", description="MAAC (Uniform): every attention weight 1/(N-1)",
-    uses=sac.SAC_FIELDS | _ATTENTION, defaults=dict(uniform_attention=True), build=sac.build_maac_uniform))
-register(MethodSpec(
-    name="maddpg", description="MADDPG (Discrete): concatenating critic per agent, Gumbel-Softmax policies (maddpg-pytorch)",
-    uses=maddpg.MADDPG_FIELDS, defaults=maddpg.DEFAULTS, build=maddpg.build_maddpg, auto_critic_hidden=True))
-register(MethodSpec(
-    name="ddpg", description="DDPG (Discrete): MADDPG with each critic on its own observation and action",
-    uses=maddpg.DDPG_FIELDS, defaults=maddpg.DEFAULTS, build=maddpg.build_ddpg, auto_critic_hidden=True))
-register(MethodSpec(
-    name="maddpg_sac", description="MADDPG+SAC: one concatenating critic per agent, MAAC's soft actor-critic",
-    uses=sac.SAC_FIELDS, defaults=dict(critic_hidden_dim=0), build=critics.build_maddpg_sac,
-    auto_critic_hidden=True))
-register(MethodSpec(
-    name="coma", description="COMA: shared critic, counterfactual baseline, TD(lambda), on-policy",
-    uses=coma.COMA_FIELDS, defaults=coma.COMA_DEFAULTS, build=coma.build_coma, auto_critic_hidden=True))
-register(MethodSpec(
-    name="coma_sac", description="COMA+SAC: one critic shared by all agents (agent id input), MAAC's soft actor-critic",
-    uses=sac.SAC_FIELDS, defaults=dict(critic_hidden_dim=0), build=critics.build_coma_sac,
-    auto_critic_hidden=True))
+register(MethodSpec("MAAC: attention critic, multi-agent advantage, soft actor-critic",
+                    maac.MAACConfig, maac.build_maac))
+register(MethodSpec("MAAC (Uniform): every attention weight 1/(N-1)", maac.MAACUniformConfig, maac.build_maac_uniform))
+register(MethodSpec("MADDPG (Discrete): concatenating critic per agent, Gumbel-Softmax policies (maddpg-pytorch)",
+                    maddpg.MADDPGConfig, maddpg.build_maddpg))
+register(MethodSpec("DDPG (Discrete): MADDPG with each critic on its own observation and action",
+                    maddpg.DDPGConfig, maddpg.build_ddpg))
+register(MethodSpec("MADDPG+SAC: one concatenating critic per agent, MAAC's soft actor-critic",
+                    critics.MADDPGSACConfig, critics.build_maddpg_sac))
+register(MethodSpec("COMA: shared critic, counterfactual baseline, TD(lambda), on-policy",
+                    coma.COMAConfig, coma.build_coma))
+register(MethodSpec("COMA+SAC: one critic shared by all agents (agent id input), MAAC's soft actor-critic",
+                    critics.COMASACConfig, critics.build_coma_sac))
 
 
 def get_method(name: str) -> MethodSpec:
@@ -49,4 +40,18 @@ def get_method(name: str) -> MethodSpec:
     return METHODS[name]
 
 
-__all__ = ["METHODS", "Data", "Learner", "MethodSpec", "get_method", "register"]
+def default_config(env: str, method: str = "maac", **overrides) -> TrainConfig:
+    """The paper's setup for ``env`` and ``method`` with flat ``overrides`` applied (shared fields and the
+    method's own, by name; a field the method does not have is a ``ValueError`` naming it)."""
+    if env not in ENV_DEFAULTS:
+        raise ValueError(f"env: unknown environment {env!r}; valid: {', '.join(ENVS)}")
+    return get_method(method).make_config(env=env, **{**ENV_DEFAULTS[env], **overrides})
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """The :class:`TrainConfig` of ``TrainConfig.to_dict()``'s output (e.g. a run folder's ``config.json``)."""
+    return TrainConfig.from_dict(d, lambda name: get_method(name).config_class)
+
+
+__all__ = ["METHODS", "Data", "Learner", "MethodSpec", "config_from_dict", "default_config", "get_method",
+           "register"]

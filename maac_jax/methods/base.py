@@ -2,16 +2,16 @@
 
 The trainer (:mod:`maac_jax.train`) owns the environments, rollouts, replay
 buffer, update schedule, host loop and checkpoints.  A method owns what
-differs between MAAC and its baselines: its networks, its losses and
-optimisers, how it acts and explores, and which targets it keeps.  It is
-registered by name in :mod:`maac_jax.methods` as a :class:`MethodSpec`, whose
-``build(config, env)`` returns a :class:`Learner` of pure functions.
+differs between MAAC and its baselines: its config (a
+:class:`~maac_jax.config.MethodConfig` subclass with its defaults), its
+networks, losses and optimisers, its state, how it acts and explores, and
+which targets it keeps.  It is registered by name in :mod:`maac_jax.methods`
+as a :class:`MethodSpec`, whose ``build(config, env)`` returns a
+:class:`Learner` of pure functions.
 
-The learner's state lives in the trainer's ``TrainState`` fields
-``policy_params``, ``policy_stats``, ``target_policy_params``,
-``target_policy_stats``, ``critic_params``, ``target_critic_params``,
-``policy_opt``, ``critic_opt`` and ``extra`` (a method's own counters, or
-``None``); a method that keeps no target policy stores ``None`` there.
+The method's state is one pytree of its own design (e.g.
+:class:`~maac_jax.methods.sac.SACState`), held in ``TrainState.learner``;
+the trainer carries it without looking inside.
 """
 from __future__ import annotations
 
@@ -21,8 +21,7 @@ from typing import Any, Callable, Mapping, NamedTuple
 import jax
 import jax.numpy as jnp
 
-LEARNER_FIELDS = ("policy_params", "policy_stats", "target_policy_params", "target_policy_stats",
-                  "critic_params", "target_critic_params", "policy_opt", "critic_opt", "extra")
+from maac_jax.config import SHARED_FIELDS, MethodConfig, TrainConfig
 
 
 class Data:
@@ -37,7 +36,7 @@ class Data:
         self.normalize_rewards = normalize_rewards
 
     def sample(self, key: jax.Array, batch_size: int):
-        """A uniform :class:`~maac_jax.losses.Batch` of ``batch_size`` transitions (rewards standardised
+        """A uniform :class:`~maac_jax.buffer.Batch` of ``batch_size`` transitions (rewards standardised
         by the buffer's statistics when the config says so)."""
         return self.buffer.sample(self.state, key, self.k, batch_size, self.normalize_rewards, self.start)
 
@@ -51,32 +50,32 @@ class Learner(NamedTuple):
     """A method's pure functions, built for one config and environment.
 
     Attributes:
-      policy: the flax policy module (``apply(vars, obs [B, A, D], train)`` -> logits ``[B, A, U]``).
-      critic: the flax critic module (for parameter counts and inspection).
-      init: ``(policy_key, critic_key) -> dict`` of the :data:`LEARNER_FIELDS` (two keys, so that every
-        method draws its initial weights from the same streams as MAAC did before the registry).
-      act: ``(policy_params, policy_stats, obs [..., A, D], key, greedy) -> actions [..., A]`` as the
-        rollouts use it (exploration included unless ``greedy``).
-      update_iteration: ``(state, data: Data, key) -> (state, metrics)``: one iteration; it may only
-        change the learner fields of ``state`` (and ``n_updates``, which the trainer increments).
+      init: ``(key_a, key_b) -> state``, the method's state pytree (two independent keys: the
+        trainer's first two streams, from which every method has drawn its initial weights).
+      act: ``(state, obs [..., A, D], key, explore, step=None) -> actions [..., A]``.  ``explore``
+        (a Python bool) False: the greedy actions; True: the method's exploring actions, with
+        ``step`` the run's environment step per rollout (what an annealed schedule reads, e.g.
+        COMA's epsilon); ``explore`` with ``step=None``: a sample of the policies themselves.
+      update_iteration: ``(state, data: Data, key) -> (state, metrics)``: one iteration.
       metric_names: the keys of ``metrics`` in the order the CSV lists them; each metric is a scalar,
         ``[A]`` (per agent) or ``[H, A]`` (per head and agent).
+      networks: name -> flax module (for inspection, evaluation and analyses).
+      optimizers: name -> the ``optax`` chains the learner applies (for tests and inspection; the
+        shared code never names them).
+      parameters: ``state -> {name: params}``, the trainable parameters (targets, statistics and
+        optimiser states excluded), for parameter counts.
       on_policy: updates run on the episode batch just collected (once per batch, at its end), not on
         the replay schedule; the buffer then holds exactly one episode batch.
-      act_exploration: ``(policy_params, policy_stats, obs, key, step) -> actions`` when exploration
-        depends on the environment step (COMA's annealed epsilon); ``None`` means ``act``.
-      optimizers: name -> the ``optax`` chains the learner applies (for tests and inspection).
     """
 
-    policy: Any
-    critic: Any
     init: Callable
     act: Callable
     update_iteration: Callable
     metric_names: tuple
+    networks: Mapping[str, Any]
+    optimizers: Mapping[str, Any]
+    parameters: Callable
     on_policy: bool = False
-    act_exploration: Callable | None = None
-    optimizers: Mapping[str, Any] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,40 +83,62 @@ class MethodSpec:
     """A registered method.
 
     Attributes:
-      name: the ``--method`` name.
       description: one line for listings.
-      uses: config fields the method reads (besides ``config.COMMON_FIELDS``).
-      defaults: its own defaults for config fields (the rest keep
-        :class:`~maac_jax.config.MAACConfig`'s, i.e. MAAC's).
-      build: ``(config, env) -> Learner``; ``env`` is the time-limited
-        environment (``n_agents``, ``obs_dims``, ``max_obs_dim``, ``n_actions``).
-      auto_critic_hidden: ``critic_hidden_dim = 0`` picks the size that
-        matches MAAC's parameter count.
+      config_class: the method's :class:`~maac_jax.config.MethodConfig` subclass (its ``name`` is
+        the ``--method`` name; its defaults are the method's).
+      build: ``(config: TrainConfig, env) -> Learner``; ``env`` is the time-limited environment
+        (``n_agents``, ``obs_dims``, ``max_obs_dim``, ``n_actions``).
     """
 
-    name: str
     description: str
-    uses: frozenset
-    defaults: Mapping[str, Any]
+    config_class: type
     build: Callable
-    auto_critic_hidden: bool = False
+
+    @property
+    def name(self) -> str:
+        return self.config_class.name
+
+    @property
+    def auto_critic_hidden(self) -> bool:
+        return self.config_class.auto_critic_hidden
+
+    @property
+    def uses(self) -> frozenset:
+        """The config fields, shared or the method's own, that the method reads."""
+        shared = set(SHARED_FIELDS) - set(self.config_class.ignored_shared)
+        return frozenset(shared | set(self.config_class.field_names()))
 
     def default(self, field: str):
-        from maac_jax.config import MAACConfig
+        """The method's default of ``field`` (a shared field or one of its config's)."""
+        if field in self.config_class.__dataclass_fields__:
+            return self.config_class.__dataclass_fields__[field].default
+        if field in self.config_class.shared_defaults:
+            return self.config_class.shared_defaults[field]
+        return TrainConfig.__dataclass_fields__[field].default
 
-        if field in self.defaults:
-            return self.defaults[field]
-        return MAACConfig.__dataclass_fields__[field].default
+    def make_config(self, **fields) -> TrainConfig:
+        """A :class:`TrainConfig` of this method from flat ``fields`` (shared and the method's own).
+
+        A name that is neither is a ``ValueError`` naming it.
+        """
+        own = set(self.config_class.field_names())
+        unknown = sorted(set(fields) - own - set(SHARED_FIELDS))
+        if unknown:
+            raise ValueError(f"method {self.name} does not use {', '.join(unknown)} "
+                             f"(its fields: {', '.join(sorted(own))})")
+        method: MethodConfig = self.config_class(**{k: v for k, v in fields.items() if k in own})
+        shared = {**self.config_class.shared_defaults, **{k: v for k, v in fields.items() if k not in own}}
+        return TrainConfig(method=method, **shared)
 
 
 def count_params(tree) -> int:
     return int(sum(x.size for x in jax.tree.leaves(tree)))
 
 
-def learner_param_counts(learner: Learner) -> tuple[int, int]:
-    """``(policy, critic)`` trainable parameters over all agents (targets and statistics excluded)."""
+def learner_param_counts(learner: Learner) -> dict[str, int]:
+    """Trainable parameters over all agents per network (targets, statistics excluded)."""
     shapes = jax.eval_shape(learner.init, jax.random.PRNGKey(0), jax.random.PRNGKey(1))
-    return count_params(shapes["policy_params"]), count_params(shapes["critic_params"])
+    return {name: count_params(tree) for name, tree in learner.parameters(shapes).items()}
 
 
 def zeros_like_shapes(shapes):

@@ -74,23 +74,95 @@ Where this departs from pymarl, and why:
 """
 from __future__ import annotations
 
-from typing import Sequence
+import dataclasses
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import struct
 
+from maac_jax.config import MethodConfig, require
+from maac_jax.methods.base import Learner
+from maac_jax.methods.sac import check_critic_hidden
 from maac_jax.networks import Policies, _uniform_init
 from maac_jax.optim import global_norm, torch_clip_by_global_norm
 
-COMA_FIELDS = frozenset({
-    "pol_hidden_dim", "critic_hidden_dim", "pi_lr", "q_lr", "gamma", "num_updates", "td_lambda",
-    "target_update_interval", "grad_norm_clip", "epsilon_start", "epsilon_finish", "epsilon_anneal_steps",
-})
-# pymarl's default.yaml (lr and critic_lr 5e-4 also in coma.yaml); gamma 0.99 is MAAC's default too.
-COMA_DEFAULTS = dict(pi_lr=0.0005, q_lr=0.0005, gamma=0.99, num_updates=1, critic_hidden_dim=0)
+@dataclasses.dataclass(frozen=True)
+class COMAConfig(MethodConfig):
+    """COMA's settings; defaults: pymarl's (``default.yaml``, ``coma.yaml``), gamma 0.99 as MAAC's.
+
+    COMA is on-policy: it ignores the replay buffer's settings and learns from
+    each episode batch as collected, with raw rewards (pymarl's), where every
+    other method here standardises sampled rewards.
+
+    Attributes:
+      pol_hidden_dim: policy hidden size (MAAC's policies).
+      critic_hidden_dim: critic hidden size; 0 means "chosen so the method's
+        parameter count matches MAAC's at its defaults on this task".
+      pi_lr: policy RMSprop learning rate.
+      q_lr: critic RMSprop learning rate.
+      gamma: discount.
+      td_lambda: lambda of the TD(lambda) critic targets.
+      target_update_interval: the target critic is refreshed every this
+        many critic updates.
+      grad_norm_clip: gradient norm clip (critic and policies).
+      epsilon_start: exploration floor mixed into the policies' action
+        probabilities at the start, annealed linearly to ``epsilon_finish``.
+      epsilon_finish: the floor at the end of the annealing.
+      epsilon_anneal_steps: transitions over all rollouts (pymarl's
+        ``t_env``, counted at the start of each episode batch) over which
+        epsilon anneals.
+    """
+
+    name = "coma"
+    ignored_shared = frozenset({"buffer_size", "buffer_dtype", "batch_size", "steps_per_update",
+                                "normalize_rewards"})
+    shared_defaults = dict(num_updates=1)
+    auto_critic_hidden = True
+    pol_hidden_dim: int = 128
+    critic_hidden_dim: int = 0
+    pi_lr: float = 0.0005
+    q_lr: float = 0.0005
+    gamma: float = 0.99
+    td_lambda: float = 0.8
+    target_update_interval: int = 200
+    grad_norm_clip: float = 10.0
+    epsilon_start: float = 0.5
+    epsilon_finish: float = 0.01
+    epsilon_anneal_steps: int = 100_000
+
+    def validate(self) -> None:
+        require(self, ">=1", "pol_hidden_dim", "target_update_interval", "epsilon_anneal_steps")
+        check_critic_hidden(self)
+        require(self, ">0", "pi_lr", "q_lr", "grad_norm_clip")
+        require(self, "[0,1]", "gamma", "td_lambda", "epsilon_start", "epsilon_finish")
+
+
+@struct.dataclass
+class COMAState:
+    """COMA's state.
+
+    Attributes:
+      policy_params / policy_stats: stacked policy weights and running batch-norm statistics.
+      critic_params / target_critic_params: the shared critic and its target.
+      policy_opt / critic_opt: the RMSprop states.
+      critic_updates: critic gradient steps so far.
+      last_target_update: ``critic_updates`` at the last target refresh.
+    """
+
+    policy_params: Any
+    policy_stats: Any
+    critic_params: Any
+    target_critic_params: Any
+    policy_opt: Any
+    critic_opt: Any
+    critic_updates: jax.Array
+    last_target_update: jax.Array
+
+
 RMSPROP_ALPHA = 0.99
 RMSPROP_EPS = 1e-5
 
@@ -162,12 +234,13 @@ class COMACritic(nn.Module):
 
 
 def epsilon_at(config, k) -> jax.Array:
-    """The exploration floor at global step ``k`` (per rollout): pymarl's linear schedule at
-    ``t_env = (k - k % T) * R`` transitions (see the module docstring)."""
+    """The exploration floor at global step ``k`` (per rollout) of ``config`` (a ``TrainConfig``):
+    pymarl's linear schedule at ``t_env = (k - k % T) * R`` transitions (see the module docstring)."""
+    m = config.method
     k = jnp.asarray(k, jnp.int32)
     t_env = (k - k % config.episode_length) * config.n_rollouts
-    delta = (config.epsilon_start - config.epsilon_finish) / config.epsilon_anneal_steps
-    return jnp.maximum(config.epsilon_finish, config.epsilon_start - delta * t_env.astype(jnp.float32))
+    delta = (m.epsilon_start - m.epsilon_finish) / m.epsilon_anneal_steps
+    return jnp.maximum(m.epsilon_finish, m.epsilon_start - delta * t_env.astype(jnp.float32))
 
 
 def floored_probs(logits: jax.Array, epsilon) -> jax.Array:
@@ -240,43 +313,41 @@ METRIC_NAMES = ("critic_loss", "critic_grad_norm", "policy_loss", "entropy", "po
 
 def build_coma(config, env):
     """The COMA :class:`~maac_jax.methods.base.Learner` (see the module docstring)."""
-    from maac_jax.methods.base import Learner
-
+    m = config.method
     n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, env.n_actions[0]
     length = config.episode_length
-    policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=config.pol_hidden_dim)
-    critic = COMACritic(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=config.critic_hidden_dim)
+    policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.pol_hidden_dim)
+    critic = COMACritic(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.critic_hidden_dim)
     critic_loss = make_critic_step_loss(critic)
     policy_loss = make_policy_loss(policy)
-    critic_tx = optax.chain(torch_clip_by_global_norm(config.grad_norm_clip), torch_rmsprop(config.q_lr))
-    policy_tx = optax.chain(torch_clip_by_global_norm(config.grad_norm_clip), torch_rmsprop(config.pi_lr))
+    critic_tx = optax.chain(torch_clip_by_global_norm(m.grad_norm_clip), torch_rmsprop(m.q_lr))
+    policy_tx = optax.chain(torch_clip_by_global_norm(m.grad_norm_clip), torch_rmsprop(m.pi_lr))
 
     def init(k_pol, k_crit):
         dummy_obs = jnp.zeros((2, n_agents, obs_dim))
         pvars = policy.init(k_pol, dummy_obs, train=False)
         cparams = critic.init(k_crit, dummy_obs, jnp.zeros((2, n_agents), jnp.int32))["params"]
         zero = jnp.zeros((), jnp.int32)
-        return dict(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
-                    target_policy_params=None, target_policy_stats=None,
-                    critic_params=cparams, target_critic_params=cparams,
-                    policy_opt=policy_tx.init(pvars["params"]), critic_opt=critic_tx.init(cparams),
-                    extra=dict(critic_updates=zero, last_target_update=zero))
+        return COMAState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
+                         critic_params=cparams, target_critic_params=cparams,
+                         policy_opt=policy_tx.init(pvars["params"]), critic_opt=critic_tx.init(cparams),
+                         critic_updates=zero, last_target_update=zero)
 
     def logits_of(policy_params, policy_stats, obs):
         flat = obs.reshape((-1,) + obs.shape[-2:])
         logits = policy.apply({"params": policy_params, "batch_stats": policy_stats}, flat, train=False)
         return logits.reshape(obs.shape[:-1] + (n_actions,))
 
-    def act(policy_params, policy_stats, obs, key, greedy: bool = False):
-        """Actions ``[..., A]`` for ``obs [..., A, D]``: argmax, or a sample without the epsilon
-        floor (pymarl's test mode); running batch-norm statistics."""
-        logits = logits_of(policy_params, policy_stats, obs)
-        return jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits, axis=-1)
-
-    def act_exploration(policy_params, policy_stats, obs, key, step):
-        """Actions ``[..., A]`` sampled from the epsilon-floored policies at global step ``step``."""
-        pi = floored_probs(logits_of(policy_params, policy_stats, obs), epsilon_at(config, step))
-        return jax.random.categorical(key, jnp.log(pi), axis=-1)
+    def act(state: COMAState, obs, key, explore: bool, step=None):
+        """Actions ``[..., A]`` for ``obs [..., A, D]`` (running batch-norm statistics): greedy; or,
+        exploring at global step ``step``, sampled from the epsilon-floored policies; or, exploring
+        with no step, sampled without the floor (pymarl's test mode)."""
+        logits = logits_of(state.policy_params, state.policy_stats, obs)
+        if not explore:
+            return jnp.argmax(logits, -1)
+        if step is None:
+            return jax.random.categorical(key, logits, axis=-1)
+        return jax.random.categorical(key, jnp.log(floored_probs(logits, epsilon_at(config, step))), axis=-1)
 
     def train_critic(critic_params, critic_opt, batch):
         """Seq-mode critic training, backwards over time; returns the new critic, its optimiser
@@ -300,14 +371,14 @@ def build_coma(config, env):
         batch = data.last_steps(length)  # [T, R, ...]
         epsilon = epsilon_at(config, data.k)
         n_rollouts = batch.obs.shape[1]
-        final_actions = act_exploration(state.policy_params, state.policy_stats, batch.next_obs[-1], key, data.k)
+        final_actions = act(state, batch.next_obs[-1], key, True, data.k)
         obs = jnp.concatenate([batch.obs, batch.next_obs[-1:]])  # [T + 1, R, A, D]
         actions = jnp.concatenate([batch.action, final_actions[None]])
         target_q_all = critic.apply({"params": state.target_critic_params},
                                     obs.reshape((-1, n_agents, obs_dim)), actions.reshape((-1, n_agents)))
         target_q = jnp.take_along_axis(target_q_all, actions.reshape((-1, n_agents, 1)), axis=-1)[..., 0]
         targets = td_lambda_targets(batch.reward, target_q.reshape(length + 1, n_rollouts, n_agents),
-                                    config.gamma, config.td_lambda)
+                                    m.gamma, m.td_lambda)
 
         critic_params, critic_opt, q_all, cmet = train_critic(
             state.critic_params, state.critic_opt, (batch.obs, batch.action, targets))
@@ -318,21 +389,20 @@ def build_coma(config, env):
         pupd, policy_opt = policy_tx.update(pgrads, state.policy_opt, state.policy_params)
         policy_params = optax.apply_updates(state.policy_params, pupd)
 
-        critic_updates = state.extra["critic_updates"] + length
-        refresh = (critic_updates - state.extra["last_target_update"]) >= config.target_update_interval
+        critic_updates = state.critic_updates + length
+        refresh = (critic_updates - state.last_target_update) >= m.target_update_interval
         target_critic_params = jax.tree.map(lambda t, c: jnp.where(refresh, c, t),
                                             state.target_critic_params, critic_params)
-        extra = dict(critic_updates=critic_updates,
-                     last_target_update=jnp.where(refresh, critic_updates, state.extra["last_target_update"]))
         state = state.replace(critic_params=critic_params, critic_opt=critic_opt,
                               target_critic_params=target_critic_params, policy_params=policy_params,
-                              policy_stats=policy_stats, policy_opt=policy_opt, extra=extra)
+                              policy_stats=policy_stats, policy_opt=policy_opt, critic_updates=critic_updates,
+                              last_target_update=jnp.where(refresh, critic_updates, state.last_target_update))
         metrics = dict(critic_loss=jnp.mean(cmet["critic_loss"]), critic_grad_norm=jnp.mean(cmet["critic_grad_norm"]),
                        td_error_abs=jnp.mean(cmet["td_error_abs"]), policy_loss=ploss, entropy=pmet["entropy"],
                        policy_grad_norm=global_norm(pgrads), advantage_mean=jnp.mean(pmet["advantage"]),
                        epsilon=epsilon)
         return state, metrics
 
-    return Learner(policy=policy, critic=critic, init=init, act=act, update_iteration=update_iteration,
-                   metric_names=METRIC_NAMES, on_policy=True, act_exploration=act_exploration,
-                   optimizers=dict(critic=critic_tx, policy=policy_tx))
+    return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=METRIC_NAMES,
+                   networks=dict(policy=policy, critic=critic), optimizers=dict(critic=critic_tx, policy=policy_tx),
+                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params), on_policy=True)

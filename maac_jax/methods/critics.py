@@ -33,6 +33,7 @@ per agent.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from typing import Sequence
 
@@ -41,7 +42,36 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from maac_jax.methods.sac import CriticParts, SACConfig, make_sac_learner
 from maac_jax.networks import BN_EPS, StackedDense, leaky_relu
+
+
+@dataclasses.dataclass(frozen=True)
+class MADDPGSACConfig(SACConfig):
+    """MADDPG+SAC's settings: MAAC's soft actor-critic ones, the critic matched to MAAC's size by default.
+
+    Attributes:
+      critic_hidden_dim: critic hidden size; 0 means "chosen so the method's
+        parameter count matches MAAC's at its defaults on this task".
+    """
+
+    name = "maddpg_sac"
+    auto_critic_hidden = True
+    critic_hidden_dim: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class COMASACConfig(SACConfig):
+    """COMA+SAC's settings: MAAC's soft actor-critic ones, the critic matched to MAAC's size by default.
+
+    Attributes:
+      critic_hidden_dim: critic hidden size; 0 means "chosen so the method's
+        parameter count matches MAAC's at its defaults on this task".
+    """
+
+    name = "coma_sac"
+    auto_critic_hidden = True
+    critic_hidden_dim: int = 0
 
 
 def _as_onehot(actions, obs, n_actions: int):
@@ -151,7 +181,7 @@ class COMAInputLayer(nn.Module):
         return (o @ w_obs + b)[None] + jnp.einsum("ij,jbh->ibh", others, slot) + w_id[:, None, :]
 
 
-class MADDPGCritic(nn.Module):
+class ConcatenatingCritics(nn.Module):
     """MADDPG's concatenating critics, one per agent (own weights, stacked on the agent axis).
 
     Critic ``i``: ``all_q_i = fc3_i LReLU(fc2_i LReLU(fc1_i BN([o, a_-i])))``
@@ -181,7 +211,7 @@ class MADDPGCritic(nn.Module):
         return _take_q(all_q, int_actions), all_q, {}
 
 
-class COMACritic(nn.Module):
+class SharedCritic(nn.Module):
     """COMA's critic: one network for all agents, told apart by a one-hot agent id.
 
     Agent ``i``'s input is ``[o, a_1, ..., a_N, e_i]`` with its own slot
@@ -225,10 +255,8 @@ def maddpg_sac_critic(config, env):
     by the number of agents; the clip stays ``critic_clip_per_agent * N`` over
     all critics together, as for MAAC.
     """
-    from maac_jax.methods.sac import CriticParts
-
-    return CriticParts(MADDPGCritic(obs_dims=tuple(env.obs_dims), n_actions=env.n_actions[0],
-                                    hidden_dim=config.critic_hidden_dim))
+    return CriticParts(ConcatenatingCritics(obs_dims=tuple(env.obs_dims), n_actions=env.n_actions[0],
+                                            hidden_dim=config.method.critic_hidden_dim))
 
 
 # COMA's critic parameters: all of them are shared by the agents.
@@ -250,19 +278,13 @@ def coma_sac_critic(config, env):
     MAAC clips its scaled gradient (both shared and per-agent parts) to that
     same threshold.
     """
-    from maac_jax.methods.sac import CriticParts
-
-    return CriticParts(COMACritic(obs_dims=tuple(env.obs_dims), n_actions=env.n_actions[0],
-                                  hidden_dim=config.critic_hidden_dim), shared=COMA_SHARED_PARAMS)
+    return CriticParts(SharedCritic(obs_dims=tuple(env.obs_dims), n_actions=env.n_actions[0],
+                                    hidden_dim=config.method.critic_hidden_dim), shared=COMA_SHARED_PARAMS)
 
 
 def build_maddpg_sac(config, env):
-    from maac_jax.methods.sac import make_sac_learner
-
     return make_sac_learner(config, env, maddpg_sac_critic(config, env))
 
 
 def build_coma_sac(config, env):
-    from maac_jax.methods.sac import make_sac_learner
-
     return make_sac_learner(config, env, coma_sac_critic(config, env))

@@ -95,6 +95,7 @@ with replacement (the code's without).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, NamedTuple, Sequence
 
@@ -104,20 +105,99 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from flax import struct
+
+from maac_jax.config import MethodConfig, require
+from maac_jax.methods.base import Learner
 from maac_jax.methods.critics import true_entries
+from maac_jax.methods.sac import check_critic_hidden
 from maac_jax.networks import BN_MOMENTUM, StackedDense, batch_norm, input_mask
 from maac_jax.optim import global_norm, per_agent_norm, soft_update, torch_adam, torch_clip_by_global_norm
 
-DDPG_FIELDS = frozenset({
-    "pol_hidden_dim", "critic_hidden_dim", "pi_lr", "q_lr", "tau", "gamma", "policy_reg", "policy_clip",
-    "critic_clip", "gumbel_temperature", "buffer_size", "buffer_dtype", "batch_size", "steps_per_update",
-    "num_updates", "normalize_rewards",
-})
-MADDPG_FIELDS = DDPG_FIELDS | {"other_actions"}
+@dataclasses.dataclass(frozen=True)
+class DDPGConfig(MethodConfig):
+    """DDPG (Discrete)'s settings; defaults: maddpg-pytorch's (``main.py``, ``MADDPG.__init__``).
 
-# The code's defaults (main.py, MADDPG.__init__); the rest keep MAAC's.
-DEFAULTS = dict(pi_lr=0.01, q_lr=0.01, tau=0.01, gamma=0.95, policy_clip=0.5, critic_clip=0.5, num_updates=12,
-                critic_hidden_dim=0, policy_reg=1e-3, gumbel_temperature=1.0)
+    Attributes:
+      pol_hidden_dim: policy hidden size (MAAC's 128; the code's 64 with ``--hidden-dim 64``).
+      critic_hidden_dim: critic hidden size; 0 means "chosen so the method's
+        parameter count matches MAAC's at its defaults on this task".
+      pi_lr: policy Adam learning rate.
+      q_lr: critic Adam learning rate.
+      tau: soft target update rate.
+      gamma: discount.
+      policy_reg: weight of the policy-logit regulariser.
+      policy_clip: per-policy gradient norm clip.
+      critic_clip: per-critic gradient norm clip (each agent's critic is
+        clipped on its own).
+      gumbel_temperature: Gumbel-Softmax temperature of the straight-through
+        policy gradient.
+    """
+
+    name = "ddpg"
+    shared_defaults = dict(num_updates=12)  # the code's n_rollout_threads iterations per round
+    auto_critic_hidden = True
+    pol_hidden_dim: int = 128
+    critic_hidden_dim: int = 0
+    pi_lr: float = 0.01
+    q_lr: float = 0.01
+    tau: float = 0.01
+    gamma: float = 0.95
+    policy_reg: float = 1e-3
+    policy_clip: float = 0.5
+    critic_clip: float = 0.5
+    gumbel_temperature: float = 1.0
+
+    def validate(self) -> None:
+        require(self, ">=1", "pol_hidden_dim")
+        check_critic_hidden(self)
+        require(self, ">0", "pi_lr", "q_lr", "policy_clip", "critic_clip", "gumbel_temperature")
+        require(self, ">=0", "policy_reg")
+        require(self, "(0,1]", "tau")
+        require(self, "[0,1]", "gamma")
+
+
+@dataclasses.dataclass(frozen=True)
+class MADDPGConfig(DDPGConfig):
+    """MADDPG (Discrete)'s settings: DDPG's and the rule for the other agents' actions.
+
+    Attributes:
+      other_actions: the policy update feeds the critic the other agents'
+        actions from ``current`` (their current policies' greedy one-hot
+        actions, the authors' code) or ``buffer`` (the sampled transition's,
+        the paper and openai/maddpg).
+    """
+
+    name = "maddpg"
+    other_actions: str = "current"
+
+    def validate(self) -> None:
+        super().validate()
+        if self.other_actions not in ("current", "buffer"):
+            raise ValueError(f"other_actions must be 'current' or 'buffer', got {self.other_actions!r}")
+
+
+@struct.dataclass
+class MADDPGState:
+    """MADDPG's (and DDPG's) state: per-agent networks stacked on the agent axis, one optimiser each.
+
+    Attributes:
+      policy_params / policy_stats: policy weights (input batch norm's affine
+        parameters included) and running batch-norm statistics.
+      target_policy_params / target_policy_stats: the target policies.
+      critic_params / target_critic_params: the critics and their targets.
+      policy_opt / critic_opt: the optimisers' states, ``[A]``-stacked.
+    """
+
+    policy_params: Any
+    policy_stats: Any
+    target_policy_params: Any
+    target_policy_stats: Any
+    critic_params: Any
+    target_critic_params: Any
+    policy_opt: Any
+    critic_opt: Any
+
 
 GUMBEL_EPS = 1e-20  # the code's sample_gumbel eps
 
@@ -391,13 +471,12 @@ def entropy(logits):
 
 def make_learner(config, env, centralised: bool):
     """The MADDPG (``centralised``) or DDPG learner (see the module docstring)."""
-    from maac_jax.methods.base import Learner
-
+    m = config.method
     n_agents, width, n_actions = env.n_agents, env.max_obs_dim, env.n_actions[0]
-    nets = make_networks(config, env.obs_dims, n_actions, centralised)
-    rule = config.other_actions if centralised else "buffer"
-    losses = make_losses(config, nets, rule)
-    critic_tx, policy_tx = critic_optimizer(config), policy_optimizer(config)
+    nets = make_networks(m, env.obs_dims, n_actions, centralised)
+    rule = m.other_actions if centralised else "buffer"
+    losses = make_losses(m, nets, rule)
+    critic_tx, policy_tx = critic_optimizer(m), policy_optimizer(m)
 
     def init(k_pol, k_crit):
         dummy_obs = jnp.zeros((2, n_agents, width))
@@ -405,18 +484,20 @@ def make_learner(config, env, centralised: bool):
         cparams = nets.critic.init(k_crit, nets.critic_inputs(dummy_obs, jnp.zeros((2, n_agents, n_actions))),
                                    train=True)["params"]
         # one optimiser per agent, as the code's: states stacked on the agent axis
-        return dict(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
-                    target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
-                    critic_params=cparams, target_critic_params=cparams,
-                    policy_opt=jax.vmap(policy_tx.init)(pvars["params"]),
-                    critic_opt=jax.vmap(critic_tx.init)(cparams), extra=None)
+        return MADDPGState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
+                           target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
+                           critic_params=cparams, target_critic_params=cparams,
+                           policy_opt=jax.vmap(policy_tx.init)(pvars["params"]),
+                           critic_opt=jax.vmap(critic_tx.init)(cparams))
 
-    def act(policy_params, policy_stats, obs, key, greedy: bool = False):
-        """Actions ``[..., A]`` for ``obs [..., A, D]`` (running statistics): greedy, or the hard
-        Gumbel-Softmax sample (a categorical sample of the logits)."""
+    def act(state: MADDPGState, obs, key, explore: bool, step=None):
+        """Actions ``[..., A]`` for ``obs [..., A, D]`` (running statistics): exploring, the hard
+        Gumbel-Softmax sample (a categorical sample of the logits); else greedy."""
+        del step
         flat = obs.reshape((-1,) + obs.shape[-2:])
-        logits = nets.policy.apply({"params": policy_params, "batch_stats": policy_stats}, flat, train=False)
-        actions = jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits, axis=-1)
+        logits = nets.policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats}, flat,
+                                   train=False)
+        actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
 
     agents = jnp.arange(n_agents)
@@ -484,7 +565,7 @@ def make_learner(config, env, centralised: bool):
             next_x = own_next, onehot_from_logits(jnp.swapaxes(policy_logits(
                 state.target_policy_params, state.target_policy_stats, jnp.swapaxes(own_next, 0, 1)), 0, 1))
         next_q = nets.critic.apply({"params": state.target_critic_params}, next_x, train=True)[..., 0]
-        y = jax.lax.stop_gradient(diag(batches.reward) + config.gamma * next_q)  # [A, B]
+        y = jax.lax.stop_gradient(diag(batches.reward) + m.gamma * next_q)  # [A, B]
         x = parts(batches.obs, buffer_onehot)
 
         def critic_loss(params):
@@ -519,11 +600,11 @@ def make_learner(config, env, centralised: bool):
 
             def policy_loss(params):
                 logits = stacked_policy(params, own_obs)  # [A, B, U]
-                action = gumbel_straight_through(logits, gumbels, config.gumbel_temperature)
+                action = gumbel_straight_through(logits, gumbels, m.gumbel_temperature)
                 onehot = jnp.where(eye, action[:, :, None, :], buffer_onehot)
                 q = nets.critic.apply({"params": jax.lax.stop_gradient(cp)}, parts(batches.obs, onehot),
                                       train=True)[..., 0]
-                loss = -jnp.mean(q, axis=1) + config.policy_reg * jnp.mean(jnp.square(logits), axis=(1, 2))
+                loss = -jnp.mean(q, axis=1) + m.policy_reg * jnp.mean(jnp.square(logits), axis=(1, 2))
                 return jnp.sum(loss), (loss, logits)
 
             (_, (ploss, logits)), pgrad = jax.value_and_grad(policy_loss, has_aux=True)(pp)
@@ -535,15 +616,17 @@ def make_learner(config, env, centralised: bool):
             policy_params=pp, policy_opt=popt, critic_params=cp, critic_opt=copt,
             policy_stats=moved_stats(ps, batches.obs, own_only=not sequential),
             target_policy_stats=moved_stats(state.target_policy_stats, batches.next_obs, own_only=not centralised),
-            target_critic_params=soft_update(state.target_critic_params, cp, config.tau),
-            target_policy_params=soft_update(state.target_policy_params, pp, config.tau))
+            target_critic_params=soft_update(state.target_critic_params, cp, m.tau),
+            target_policy_params=soft_update(state.target_policy_params, pp, m.tau))
         metrics = dict(critic_loss=jnp.sum(mse), critic_grad_norm=critic_norm, policy_loss=ploss,
                        policy_grad_norm=policy_norm, entropy=ent)
         return state, metrics
 
     names = ("critic_loss", "critic_grad_norm", "policy_loss", "entropy", "policy_grad_norm")
-    return Learner(policy=nets.policy, critic=nets.critic, init=init, act=act, update_iteration=update_iteration,
-                   metric_names=names, optimizers=dict(critic=critic_tx, policy=policy_tx))
+    return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=names,
+                   networks=dict(policy=nets.policy, critic=nets.critic),
+                   optimizers=dict(critic=critic_tx, policy=policy_tx),
+                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params))
 
 
 def build_maddpg(config, env):

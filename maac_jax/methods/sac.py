@@ -1,33 +1,169 @@
 """Soft actor-critic with the multi-agent advantage baseline, over a choice of critics.
 
-MAAC is this learner with the attention critic; the baselines MAAC
-(Uniform), MADDPG+SAC and COMA+SAC swap only the critic (see
-:data:`CRITICS`).  One iteration, as the reference's ``AttentionSAC`` runs it:
-sample a batch, one critic update (target from the target policies' sampled
-next actions and the target critic, entropy term ``-log pi / reward_scale``),
-one update of all policies (all agents' actions sampled from the current
-policies, advantage against ``b = sum_a pi(a) Q(a, a_-i)``), then a soft
-update of every target.
+MAAC is this learner with the attention critic (:mod:`maac_jax.methods.maac`);
+the baselines MAAC (Uniform), MADDPG+SAC and COMA+SAC swap only the critic.
+One iteration, as the reference's ``AttentionSAC`` runs it: sample a batch,
+one critic update (target from the target policies' sampled next actions and
+the target critic, entropy term ``-log pi / reward_scale``), one update of
+all policies (all agents' actions sampled from the current policies,
+advantage against ``b = sum_a pi(a) Q(a, a_-i)``), then a soft update of
+every target.  ``docs/semantics.md`` ("MAAC training as the reference runs
+it") is the specification of the losses.  Shapes: ``B`` batch, ``A``
+agents, ``D`` padded observation size, ``U`` actions.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
-from maac_jax.losses import LossConfig, attention_regulariser, make_losses
-from maac_jax.networks import SHARED_CRITIC_PARAMS, AttentionCritic, Policies
+from maac_jax.buffer import Batch
+from maac_jax.config import MethodConfig, require
+from maac_jax.methods.base import Learner
+from maac_jax.networks import Policies
 from maac_jax.optim import (global_norm, per_agent_clip, per_agent_norm, soft_update, torch_adam,
                             torch_clip_by_global_norm)
 
-# Fields every SAC-family method reads.
-SAC_FIELDS = frozenset({
-    "pol_hidden_dim", "critic_hidden_dim", "pi_lr", "q_lr", "tau", "gamma", "reward_scale",
-    "critic_weight_decay", "policy_reg", "critic_clip_per_agent", "policy_clip", "buffer_size",
-    "buffer_dtype", "batch_size", "steps_per_update", "num_updates", "normalize_rewards",
-})
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig(MethodConfig):
+    """The settings every soft actor-critic method reads (defaults: the authors' MAAC code).
+
+    Attributes:
+      pol_hidden_dim: policy hidden size.
+      critic_hidden_dim: critic hidden size; for a baseline's critic 0 means
+        "chosen so the method's parameter count matches MAAC's at its defaults
+        on this task" (``python -m experiments.methods``).
+      pi_lr: policy Adam learning rate.
+      q_lr: critic Adam learning rate.
+      tau: soft target update rate (the code's 0.001; the paper says 0.005).
+      gamma: discount.
+      reward_scale: SAC reward scale (entropy temperature ``1/reward_scale``).
+      critic_weight_decay: L2 decay added to the critic's gradient (Adam style).
+      policy_reg: weight of the policy-logit regulariser.
+      critic_clip_per_agent: the critic gradient is clipped to this times
+        the number of agents.
+      policy_clip: per-policy gradient norm clip.
+    """
+
+    pol_hidden_dim: int = 128
+    critic_hidden_dim: int = 128
+    pi_lr: float = 0.001
+    q_lr: float = 0.001
+    tau: float = 0.001
+    gamma: float = 0.99
+    reward_scale: float = 100.0
+    critic_weight_decay: float = 1e-3
+    policy_reg: float = 1e-3
+    critic_clip_per_agent: float = 10.0
+    policy_clip: float = 0.5
+
+    def validate(self) -> None:
+        require(self, ">=1", "pol_hidden_dim")
+        check_critic_hidden(self)
+        require(self, ">0", "pi_lr", "q_lr", "reward_scale", "critic_clip_per_agent", "policy_clip")
+        require(self, ">=0", "critic_weight_decay", "policy_reg")
+        require(self, "(0,1]", "tau")
+        require(self, "[0,1]", "gamma")
+
+
+def check_critic_hidden(config) -> None:
+    """``critic_hidden_dim`` >= 1, or >= 0 where 0 means "matched to MAAC's parameter count"."""
+    if config.auto_critic_hidden and config.critic_hidden_dim < 0:
+        raise ValueError(f"critic_hidden_dim must be >= 0 (0: match MAAC's parameter count), "
+                         f"got {config.critic_hidden_dim}")
+    if not config.auto_critic_hidden and config.critic_hidden_dim < 1:
+        raise ValueError(f"critic_hidden_dim must be >= 1 for method {config.name}, got {config.critic_hidden_dim}")
+
+
+@struct.dataclass
+class SACState:
+    """The SAC learner's state.
+
+    Attributes:
+      policy_params / policy_stats: stacked policy weights and running
+        batch-norm statistics (``[A, D]`` mean and var).
+      target_policy_params / target_policy_stats: the target policies.
+      critic_params / target_critic_params: the critic and its target.
+      policy_opt / critic_opt: the optimisers' states.
+    """
+
+    policy_params: Any
+    policy_stats: Any
+    target_policy_params: Any
+    target_policy_stats: Any
+    critic_params: Any
+    target_critic_params: Any
+    policy_opt: Any
+    critic_opt: Any
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    gamma: float = 0.99
+    reward_scale: float = 100.0
+    policy_reg: float = 1e-3
+
+
+def sample_actions(key: jax.Array, logits: jax.Array):
+    """Samples ``[B, A]`` actions and returns ``(actions, log_pi, log_probs)``."""
+    actions = jax.random.categorical(key, logits, axis=-1)
+    log_probs = jax.nn.log_softmax(logits, axis=-1)
+    log_pi = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+    return actions, log_pi, log_probs
+
+
+def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, critic_metrics=None):
+    """Returns ``(critic_loss, policy_loss)`` of soft actor-critic with the multi-agent baseline.
+
+    ``critic`` is any module called as ``critic(obs, actions) -> (q [B, A],
+    all_q [B, A, U], aux)``; ``regulariser(aux) -> [A]`` is added to the
+    critic loss and ``critic_metrics(aux)`` to its metrics (MAAC: the
+    attention-logit penalty and the attention entropy; default: nothing).
+
+    ``critic_loss(critic_params, target_critic_params, target_policy_vars, batch, key)``
+    returns ``(loss, metrics)``; ``policy_loss(policy_params, policy_stats,
+    critic_params, obs, key)`` returns ``(loss, (new_policy_stats, metrics))``.
+    Gradients with respect to the first argument are the reference's (before
+    the shared-gradient scaling and clipping, which the optimiser applies).
+    """
+    regulariser = regulariser or (lambda aux: 0.0)
+    critic_metrics = critic_metrics or (lambda aux: {})
+
+    def critic_loss(critic_params, target_critic_params, target_policy_vars, batch: Batch, key):
+        # Target policies and target critic run in training mode in the
+        # reference: their batch norms use the statistics of this batch.
+        next_logits, _ = policy.apply(target_policy_vars, batch.next_obs, train=True, mutable=["batch_stats"])
+        next_actions, next_log_pi, _ = sample_actions(key, next_logits)
+        next_q, _, _ = critic.apply({"params": target_critic_params}, batch.next_obs, next_actions)
+        target = batch.reward + cfg.gamma * next_q - next_log_pi / cfg.reward_scale
+        target = jax.lax.stop_gradient(target)
+        q, _, aux = critic.apply({"params": critic_params}, batch.obs, batch.action)
+        mse = jnp.mean(jnp.square(q - target), axis=0)  # [A]
+        loss = jnp.sum(mse) + jnp.sum(regulariser(aux))
+        metrics = dict(critic_loss=loss, critic_mse=mse, **critic_metrics(aux))
+        return loss, metrics
+
+    def policy_loss(policy_params, policy_stats, critic_params, obs, key):
+        logits, updates = policy.apply(
+            {"params": policy_params, "batch_stats": policy_stats}, obs, train=True, mutable=["batch_stats"]
+        )
+        actions, log_pi, log_probs = sample_actions(key, logits)
+        probs = jax.nn.softmax(logits, axis=-1)
+        q, all_q, _ = critic.apply({"params": jax.lax.stop_gradient(critic_params)}, obs, actions)
+        baseline = jnp.sum(all_q * probs, axis=-1)  # multi-agent advantage baseline b
+        advantage = q - baseline
+        signal = jax.lax.stop_gradient(log_pi / cfg.reward_scale - advantage)
+        per_agent = jnp.mean(log_pi * signal, axis=0) + cfg.policy_reg * jnp.mean(jnp.square(logits), axis=(0, 2))
+        entropy = -jnp.mean(jnp.sum(log_probs * probs, axis=-1), axis=0)
+        metrics = dict(policy_loss=per_agent, entropy=entropy)
+        return jnp.sum(per_agent), (updates["batch_stats"], metrics)
+
+    return critic_loss, policy_loss
 
 
 class CriticParts(NamedTuple):
@@ -48,21 +184,11 @@ class CriticParts(NamedTuple):
     metric_names: tuple = ()
 
 
-def attention_critic(config, env, uniform: bool) -> CriticParts:
-    loss_cfg = loss_config(config)
-    regulariser, metrics = attention_regulariser(loss_cfg)
-    module = AttentionCritic(obs_dims=tuple(env.obs_dims), n_actions=env.n_actions[0],
-                             hidden_dim=config.critic_hidden_dim, attend_heads=config.attend_heads,
-                             uniform_attention=uniform)
-    return CriticParts(module, SHARED_CRITIC_PARAMS, regulariser, metrics, ("attention_entropy",))
+def loss_config(config: SACConfig) -> LossConfig:
+    return LossConfig(gamma=config.gamma, reward_scale=config.reward_scale, policy_reg=config.policy_reg)
 
 
-def loss_config(config) -> LossConfig:
-    return LossConfig(gamma=config.gamma, reward_scale=config.reward_scale,
-                      attend_reg=config.attend_reg, policy_reg=config.policy_reg)
-
-
-def scale_shared(grads, n_agents: int, shared=SHARED_CRITIC_PARAMS):
+def scale_shared(grads, n_agents: int, shared: tuple):
     """Divides the gradients of the critic's shared parts by the number of agents."""
     return {k: (jax.tree.map(lambda g: g / n_agents, v) if k in shared else v) for k, v in grads.items()}
 
@@ -81,36 +207,37 @@ def policy_optimizer(config) -> optax.GradientTransformation:
     return optax.chain(per_agent_clip(config.policy_clip), torch_adam(config.pi_lr))
 
 
-def make_sac_learner(config, env, critic_parts: CriticParts):
-    """The SAC learner (see module docstring) over ``critic_parts``."""
-    from maac_jax.methods.base import Learner
-
+def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
+    """The SAC learner (see module docstring) of ``config`` (a ``TrainConfig`` whose method config is
+    a :class:`SACConfig`) over ``critic_parts``."""
+    m = config.method
     n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, env.n_actions[0]
-    policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=config.pol_hidden_dim)
+    policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.pol_hidden_dim)
     critic = critic_parts.module
-    critic_loss, policy_loss = make_losses(policy, critic, loss_config(config),
-                                           regulariser=critic_parts.regulariser or (lambda aux: 0.0),
-                                           critic_metrics=critic_parts.metrics or (lambda aux: {}))
-    critic_tx = critic_optimizer(config, n_agents)
-    policy_tx = policy_optimizer(config)
+    critic_loss, policy_loss = make_losses(policy, critic, loss_config(m), regulariser=critic_parts.regulariser,
+                                           critic_metrics=critic_parts.metrics)
+    critic_tx = critic_optimizer(m, n_agents)
+    policy_tx = policy_optimizer(m)
 
-    def init(k_pol, k_crit):
+    def init(k_pol, k_crit) -> SACState:
         dummy_obs = jnp.zeros((2, n_agents, obs_dim))
         pvars = policy.init(k_pol, dummy_obs, train=False)
         cparams = critic.init(k_crit, dummy_obs, jnp.zeros((2, n_agents), jnp.int32))["params"]
-        return dict(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
-                    target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
-                    critic_params=cparams, target_critic_params=cparams,
-                    policy_opt=policy_tx.init(pvars["params"]), critic_opt=critic_tx.init(cparams), extra=None)
+        return SACState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
+                        target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
+                        critic_params=cparams, target_critic_params=cparams,
+                        policy_opt=policy_tx.init(pvars["params"]), critic_opt=critic_tx.init(cparams))
 
-    def act(policy_params, policy_stats, obs, key, greedy: bool = False):
-        """Actions ``[..., A]`` for observations ``[..., A, D]`` (running BN statistics)."""
+    def act(state: SACState, obs, key, explore: bool, step=None):
+        """Actions ``[..., A]`` for observations ``[..., A, D]`` (running BN statistics): sampled from
+        the policies when exploring, else their argmax."""
+        del step
         flat = obs.reshape((-1,) + obs.shape[-2:])
-        logits = policy.apply({"params": policy_params, "batch_stats": policy_stats}, flat, train=False)
-        actions = jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits, axis=-1)
+        logits = policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats}, flat, train=False)
+        actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
 
-    def update_iteration(state, data, key):
+    def update_iteration(state: SACState, data, key):
         """One critic update, one policy update and a soft target update."""
         k_sample, k_critic, k_policy = jax.random.split(key, 3)
         batch = data.sample(k_sample, config.batch_size)
@@ -131,8 +258,8 @@ def make_sac_learner(config, env, critic_parts: CriticParts):
         state = state.replace(
             critic_params=critic_params, critic_opt=critic_opt,
             policy_params=policy_params, policy_stats=policy_stats, policy_opt=policy_opt,
-            target_critic_params=soft_update(state.target_critic_params, critic_params, config.tau),
-            target_policy_params=soft_update(state.target_policy_params, policy_params, config.tau),
+            target_critic_params=soft_update(state.target_critic_params, critic_params, m.tau),
+            target_policy_params=soft_update(state.target_policy_params, policy_params, m.tau),
         )
         metrics = dict(critic_loss=cmet["critic_loss"], critic_grad_norm=critic_norm,
                        policy_loss=pmet["policy_loss"], entropy=pmet["entropy"], policy_grad_norm=policy_norm)
@@ -141,13 +268,6 @@ def make_sac_learner(config, env, critic_parts: CriticParts):
 
     names = ("critic_loss", "critic_grad_norm", "policy_loss", "entropy", "policy_grad_norm") \
         + critic_parts.metric_names
-    return Learner(policy=policy, critic=critic, init=init, act=act, update_iteration=update_iteration,
-                   metric_names=names, optimizers=dict(critic=critic_tx, policy=policy_tx))
-
-
-def build_maac(config, env):
-    return make_sac_learner(config, env, attention_critic(config, env, uniform=config.uniform_attention))
-
-
-def build_maac_uniform(config, env):
-    return make_sac_learner(config, env, attention_critic(config, env, uniform=True))
+    return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=names,
+                   networks=dict(policy=policy, critic=critic), optimizers=dict(critic=critic_tx, policy=policy_tx),
+                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params))

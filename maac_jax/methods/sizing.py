@@ -14,39 +14,35 @@ against its neighbours.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
+
+from maac_jax.environment import make_env
+from maac_jax.methods import get_method
+from maac_jax.methods.base import learner_param_counts
+from maac_jax.methods.maac import MAACConfig
 
 MAAC_CRITIC_HIDDEN = 128
 MAAC_ATTEND_HEADS = 4
 
 
-def param_counts(config, env) -> tuple[int, int]:
-    """``(policy, critic)`` trainable parameter counts of ``config``'s method on ``env``."""
-    from maac_jax.methods import get_method
-    from maac_jax.methods.base import learner_param_counts
-
-    return learner_param_counts(get_method(config.method).build(config, env))
+def param_counts(config, env) -> dict[str, int]:
+    """Trainable parameter counts per network (policy, critic) of ``config``'s method on ``env``."""
+    return learner_param_counts(get_method(config.method.name).build(config, env))
 
 
 def _maac_reference(config):
-    from maac_jax.config import MAACConfig
-
-    keep = {f.name: getattr(config, f.name) for f in dataclasses.fields(MAACConfig)
-            if f.name in ("env", "env_kwargs", "n_rollouts", "n_episodes", "episode_length", "pol_hidden_dim")}
-    return MAACConfig(**keep, method="maac", critic_hidden_dim=MAAC_CRITIC_HIDDEN, attend_heads=MAAC_ATTEND_HEADS)
+    return config.replace(method=MAACConfig(pol_hidden_dim=config.method.pol_hidden_dim,
+                                            critic_hidden_dim=MAAC_CRITIC_HIDDEN, attend_heads=MAAC_ATTEND_HEADS))
 
 
 @functools.lru_cache(maxsize=64)
-def _matched(config, n_agents: int, obs_dims: tuple, n_actions: tuple) -> int:
-    from maac_jax.train import make_env
-
+def _matched(config) -> int:
     env = make_env(config)
-    target = sum(param_counts(_maac_reference(config), env))
+    target = sum(param_counts(_maac_reference(config), env).values())
 
     def total(h):
-        return sum(param_counts(config.replace(critic_hidden_dim=h), env))
+        return sum(param_counts(config.replace(method=config.method.replace(critic_hidden_dim=h)), env).values())
 
     h1, h2, h3 = 16, 32, 64
     c1, c2, c3 = total(h1), total(h2), total(h3)
@@ -64,14 +60,14 @@ def _matched(config, n_agents: int, obs_dims: tuple, n_actions: tuple) -> int:
     return min(candidates, key=lambda x: (abs(total(x) - target), x))
 
 
-def matched_critic_hidden(config, env) -> int:
-    """The critic hidden size of ``config``'s method that matches MAAC's parameter count on ``env``."""
-    return _matched(config.replace(critic_hidden_dim=0, n_episodes=config.n_rollouts),
-                    env.n_agents, tuple(env.obs_dims), tuple(env.n_actions))
+def matched_critic_hidden(config) -> int:
+    """The critic hidden size of ``config``'s method that matches MAAC's parameter count on its task."""
+    return _matched(config.replace(method=config.method.replace(critic_hidden_dim=0)))
 
 
-def resolve_sizes(config, env):
-    """``config`` with an automatic (0) ``critic_hidden_dim`` replaced by the matched size."""
-    if config.critic_hidden_dim == 0:
-        return config.replace(critic_hidden_dim=matched_critic_hidden(config, env))
+def resolve_sizes(config):
+    """``config`` with an automatic (0) ``critic_hidden_dim`` replaced by the matched size (else itself)."""
+    m = config.method
+    if m.auto_critic_hidden and m.critic_hidden_dim == 0:
+        return config.replace(method=m.replace(critic_hidden_dim=matched_critic_hidden(config)))
     return config
