@@ -65,11 +65,9 @@ def cell_config(method: str, env: str, size: int, buffer_size: int, buffer_dtype
 
 def critic_hidden(method: str, env: str, size: int) -> int:
     """The critic hidden width of a cell: MAAC's 128, a baseline's matched to MAAC's parameter count there."""
-    import envs_jax
     from maac_jax.methods.sizing import resolve_sizes
 
-    config = cell_config(method, env, size, buffer_size=12_000)
-    return resolve_sizes(config, envs_jax.make(env, **env_kwargs(env, size))).critic_hidden_dim
+    return resolve_sizes(cell_config(method, env, size, buffer_size=12_000)).method.critic_hidden_dim
 
 
 def buffer_sizes(env: str, size: int, transitions: int = PAPER_BUFFER) -> dict:

@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from maac_jax import default_config, make_train
+from maac_jax.methods import get_method
+from maac_jax.methods.sizing import param_counts
 
 REFERENCE_ITER_S = 0.24
 REFERENCE_BATCH_S = 13.0
@@ -79,24 +81,21 @@ def memory_stats(compiled) -> dict:
 def measure(method: str, env: str, iters: int, reps: int, batches: int, n_agents: int = 8, config=None) -> dict:
     """Times one method on one task (see the module docstring).
 
-    ``config`` (a ``MAACConfig``) replaces the default one built from
+    ``config`` (a ``TrainConfig``) replaces the default one built from
     ``method``, ``env`` and ``n_agents`` (``benchmarks.scaling`` passes its
     sizes that way).
     """
-    from maac_jax.config import COMMON_FIELDS
-    from maac_jax.methods import get_method
-    from maac_jax.methods.sizing import param_counts, resolve_sizes
-
     if config is None:
         spec = get_method(method)
         overrides = dict(buffer_size=100_000) if "buffer_size" in spec.uses else {}
         if env == "ctc":
             overrides["env_kwargs"] = {"n_agents": n_agents}
         config = default_config(env, method=method, **overrides)
-        assert set(overrides) <= spec.uses | set(COMMON_FIELDS)
-    method, env = config.method, config.env
+        assert set(overrides) <= spec.uses
+    method, env = config.method.name, config.env
     trainer = make_train(config)
-    policy_n, critic_n = param_counts(resolve_sizes(config, trainer.env), trainer.env)
+    counts = param_counts(trainer.config, trainer.env)
+    policy_n, critic_n = counts["policy"], counts["critic"]
 
     jit_run = jax.jit(trainer.run, static_argnums=2, donate_argnums=0)
     programs = {}
@@ -115,11 +114,11 @@ def measure(method: str, env: str, iters: int, reps: int, batches: int, n_agents
     jax.block_until_ready(state)
     compile_run = time.perf_counter() - t
 
-    k = jnp.int32(config.episode_length - 1)  # the end of an episode batch: valid for every method
+    step_index = jnp.int32(config.episode_length - 1)  # the end of an episode batch: valid for every method
     # The state is donated, as it is inside the training scan: otherwise every
     # call would also copy the replay buffer it carries.
     step = jax.jit(trainer.update_iteration, donate_argnums=0)
-    compiled = step.lower(state, k, jax.random.PRNGKey(0)).compile()
+    compiled = step.lower(state, step_index, jax.random.PRNGKey(0)).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
@@ -129,7 +128,7 @@ def measure(method: str, env: str, iters: int, reps: int, batches: int, n_agents
     def iterations():
         s = box[0]
         for i in range(iters):
-            s, _ = compiled(s, k, jax.random.PRNGKey(i))
+            s, _ = compiled(s, step_index, jax.random.PRNGKey(i))
         box[0] = s
         return s
 

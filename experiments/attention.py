@@ -141,11 +141,11 @@ def rover_attention(weights: np.ndarray, tower_rover: np.ndarray) -> dict:
 
 def critic_weights(trainer, critic_params, obs, actions):
     """Attention weights ``[B, H, A, A]`` of the critic on a batch (``obs [B, A, D]``, ``actions [B, A]``)."""
-    _, _, aux = trainer.critic.apply({"params": critic_params}, obs, actions)
+    _, _, aux = trainer.learner.networks["critic"].apply({"params": critic_params}, obs, actions)
     return aux["weights"]
 
 
-def collect_episodes(trainer, policy_params, policy_stats, n_episodes: int, key):
+def collect_episodes(trainer, learner_state, n_episodes: int, key):
     """Greedy episodes: ``(obs [E, T, A, D], actions [E, T, A], tower_rover [E, P])``."""
     import jax
     import jax.numpy as jnp
@@ -154,14 +154,14 @@ def collect_episodes(trainer, policy_params, policy_stats, n_episodes: int, key)
     params = env.default_params.replace(max_steps=length)
 
     @jax.jit
-    def run(policy_params, policy_stats, key):
+    def run(learner_state, key):
         k_reset, k_run = jax.random.split(key)
         obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_episodes), params)
         pairing = state.env_state.tower_rover
 
         def step(carry, k):
             obs, state = carry
-            actions = trainer.act(policy_params, policy_stats, obs, k, greedy=True)
+            actions = trainer.act(learner_state, obs, k, False)
             obs2, state2, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k, n_episodes), state, actions, params)
             return (obs2, state2), (obs, actions)
@@ -169,7 +169,7 @@ def collect_episodes(trainer, policy_params, policy_stats, n_episodes: int, key)
         _, (o, a) = jax.lax.scan(step, (obs, state), jax.random.split(k_run, length))
         return jnp.swapaxes(o, 0, 1), jnp.swapaxes(a, 0, 1), pairing
 
-    return run(policy_params, policy_stats, key)
+    return run(learner_state, key)
 
 
 def rover_analysis(run_dir: Path, out: Path, n_episodes: int, seed: int, seeds=None, step=None, log=print,
@@ -190,10 +190,10 @@ def rover_analysis(run_dir: Path, out: Path, n_episodes: int, seed: int, seeds=N
     apply = jax.jit(lambda cp, o, a: weights_fn(trainer, cp, o, a))
     for i in chosen:
         pick = lambda tree: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
-        obs, actions, pairing = collect_episodes(trainer, pick(state.policy_params), pick(state.policy_stats),
-                                                 n_episodes, jax.random.PRNGKey(seed + run_seeds[i]))
+        obs, actions, pairing = collect_episodes(trainer, pick(state.learner), n_episodes,
+                                                 jax.random.PRNGKey(seed + run_seeds[i]))
         e, t = obs.shape[:2]
-        w = apply(pick(state.critic_params), obs.reshape((e * t,) + obs.shape[2:]), actions.reshape(e * t, -1))
+        w = apply(pick(state.learner.critic_params), obs.reshape((e * t,) + obs.shape[2:]), actions.reshape(e * t, -1))
         w = np.asarray(w)
         weights_all.append(w.reshape((e, t) + w.shape[1:]))
         pairing_all.append(np.asarray(pairing))

@@ -1,8 +1,9 @@
 """Shared command line of the training experiments.
 
-Every :class:`~maac_jax.config.MAACConfig` field is an option (``--tau``,
-``--batch-size``, ...) defaulting to the paper's setup for the environment;
-host options choose seeds, output folder, chunking and checkpoints, and
+Every field of the shared config and of the chosen method's config is an
+option (``--tau``, ``--batch-size``, ...; :mod:`maac_jax.cli`) defaulting to
+the paper's setup for the environment and method; host options choose the
+run length, seeds, output folder, chunking and checkpoints, and
 ``--resume RUN_DIR`` continues an interrupted run (only the length, chunk,
 checkpoint, buffer-saving, progress and plot options may change then).
 """
@@ -14,9 +15,9 @@ from pathlib import Path
 
 from maac_jax import distributed
 from maac_jax.checkpoint import CheckpointError
-from maac_jax.config import add_arguments, default_config, from_args
+from maac_jax.cli import add_arguments, flat_fields, from_args
 from experiments import _early_signals
-from maac_jax.methods import METHODS, get_method
+from maac_jax.methods import METHODS, default_config, get_method
 from maac_jax.runner import Run, RunInterrupted, RunOptions, new_run_dir, read_run_config, request_stop, stop_on_signals
 
 
@@ -24,7 +25,10 @@ def build_parser(env: str, description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m experiments.{env}", description=description,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--method", default="maac", metavar="NAME",
-                   help=f"training method, one of: {', '.join(METHODS)} (the options below show its defaults)")
+                   help=f"training method, one of: {', '.join(METHODS)} (the options below show its defaults; "
+                        "--method NAME --help lists NAME's)")
+    p.add_argument("--n-episodes", type=int, default=RunOptions.n_episodes,
+                   help="total episodes over all rollouts (rounded down to a multiple of --n-rollouts)")
     p.add_argument("--seeds", type=int, default=1, help="seeds trained together in one vmapped program")
     p.add_argument("--devices", type=int, default=0,
                    help="local devices (GPUs, or CPU devices with XLA_FLAGS=--xla_force_host_platform_device_count=N) "
@@ -175,12 +179,12 @@ def _prepare(env, args, argv, defaults, to_kwargs, parser, processes=distributed
             offset, count = processes.seed_slice(args.seeds)
             if processes.multi:  # agree on the command and the folder before any device exists (see release)
                 distributed.agree(processes, dict(config=config.to_dict(), seeds=args.seeds, out=args.out,
-                                                  devices=args.devices))
+                                                  devices=args.devices, n_episodes=args.n_episodes))
                 top = distributed.share(
-                    "run_dir", str(new_run_dir(args.out, env, config.method)) if processes.process_id == 0 else None,
+                    "run_dir", str(new_run_dir(args.out, env, config.method.name)) if processes.process_id == 0 else None,
                     processes)
                 distributed.release()
-            options = RunOptions(n_seeds=count, out_dir=args.out, chunk_batches=args.chunk,
+            options = RunOptions(n_episodes=args.n_episodes, n_seeds=count, out_dir=args.out, chunk_batches=args.chunk,
                                  checkpoint_every=args.checkpoint_every, save_buffer=args.save_buffer,
                                  progress=not args.no_progress, plot=not args.no_plot,
                                  tensorboard=bool(args.tensorboard), devices=args.devices)
@@ -211,7 +215,7 @@ def _gather(folder: Path, processes: distributed.Processes, plot: bool) -> Path:
 
         config, _ = read_run_config(folder)
         plot_learning_curve(top / "metrics.csv", top / "learning_curve.png",
-                            title=f"{config.method} on {config.env} ({processes.num_processes} processes)")
+                            title=f"{config.method.name} on {config.env} ({processes.num_processes} processes)")
     return top
 
 
@@ -257,8 +261,10 @@ def resume_overrides(parser, argv, args, env: str, run_dir=None, num_processes: 
     config, options = read_run_config(run_dir or args.resume)  # CheckpointError: handled by the caller
     if config.env != env:
         parser.exit(2, f"error: {args.resume} is a {config.env} run; resume it with python -m experiments.{config.env}\n")
-    saved_config = config.to_dict()
+    saved_config = dict(flat_fields(config), method=config.method.name)
     saved_options = dict(seeds=options.n_seeds * num_processes, out=options.out_dir)
+    if "n_episodes" in given and args.n_episodes == options.n_episodes:
+        given.discard("n_episodes")  # the saved length: nothing to change
     if num_processes > 1:  # each process folder holds its slice: seed = the run's first seed + offset
         saved_config["seed"] = distributed.read_layout(run_dir)["first_seed"]
     overrides, refused = {}, []

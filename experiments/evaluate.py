@@ -41,14 +41,14 @@ def make_evaluate(trainer, n_episodes: int, greedy: bool):
     env, length = trainer.env, trainer.config.episode_length
     params = env.default_params.replace(max_steps=length)
 
-    def evaluate(policy_params, policy_stats, key):
+    def evaluate(learner_state, key):
         k_reset, k_run = jax.random.split(key)
         obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_episodes), params)
 
         def step(carry, k):
             obs, state = carry
             k_act, k_env = jax.random.split(k)
-            actions = trainer.act(policy_params, policy_stats, obs, k_act, greedy=greedy)
+            actions = trainer.act(learner_state, obs, k_act, not greedy)  # not greedy: a sample of the policies
             obs, state2, reward, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k_env, n_episodes), state, actions, params)
             return (obs, state2), (reward, state.env_state)
@@ -81,9 +81,8 @@ def main(argv=None) -> int:
     results = {}
     gif_states = None
     for s in range(n_seeds):
-        pp = jax.tree.map(lambda x: x[s], state.policy_params)
-        ps = jax.tree.map(lambda x: x[s], state.policy_stats)
-        returns, states = evaluate(pp, ps, jax.random.PRNGKey(args.seed + s))
+        learner_state = jax.tree.map(lambda x: x[s], state.learner)
+        returns, states = evaluate(learner_state, jax.random.PRNGKey(args.seed + s))
         per_episode = np.asarray(returns).mean(axis=1)  # mean over agents
         mean = float(per_episode.mean())
         half = float(1.96 * per_episode.std(ddof=1) / np.sqrt(len(per_episode))) if len(per_episode) > 1 else 0.0

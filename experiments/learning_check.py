@@ -55,10 +55,11 @@ N_SEEDS = 4
 
 
 def run(n_episodes: int = 2880, n_seeds: int = N_SEEDS, seed: int = 0, **overrides):
-    config = default_config("rover_tower", n_episodes=n_episodes, seed=seed, **overrides)
+    config = default_config("rover_tower", seed=seed, **overrides)
     trainer = make_train(config, n_seeds=n_seeds)
     t0 = time.time()
-    state, metrics = jax.jit(jax.vmap(trainer.train))(seed_keys(seed, n_seeds))
+    n_batches = n_episodes // config.n_rollouts
+    state, metrics = jax.jit(jax.vmap(lambda key: trainer.train(key, n_batches)))(seed_keys(seed, n_seeds))
     returns = np.asarray(metrics["episode_return"]).mean(axis=-1)  # [seeds, batches]
     return returns, time.time() - t0, config
 

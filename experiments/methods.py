@@ -19,8 +19,8 @@ import sys
 
 from maac_jax import default_config
 from maac_jax.methods import METHODS
+from maac_jax.environment import make_env
 from maac_jax.methods.sizing import param_counts, resolve_sizes
-from maac_jax.train import make_env
 
 TASKS = ("ctc", "rover_tower", "coop_nav")
 TOLERANCE = 0.15
@@ -33,15 +33,15 @@ def table(tasks=TASKS) -> list[dict]:
         reference = None
         for name in METHODS:
             config = default_config(task, method=name)
-            env = make_env(config)
-            resolved = resolve_sizes(config, env)
-            policy, critic = param_counts(resolved, env)
+            resolved = resolve_sizes(config)
+            counts = param_counts(resolved, make_env(resolved))
+            policy, critic = counts["policy"], counts["critic"]
             total = policy + critic
             if name == "maac":
                 reference = total
             rows.append(dict(task=task, method=name, policy=policy, critic=critic, total=total,
-                             critic_hidden_dim=resolved.critic_hidden_dim,
-                             auto=config.critic_hidden_dim == 0, ratio=total / reference if reference else 1.0))
+                             critic_hidden_dim=resolved.method.critic_hidden_dim,
+                             auto=config.method.critic_hidden_dim == 0, ratio=total / reference if reference else 1.0))
     return rows
 
 

@@ -36,8 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import compare
-from maac_jax.config import add_arguments, default_config, explicit_fields
+from experiments import comparison
+from maac_jax.cli import add_arguments, explicit_fields
+from maac_jax.environment import make_env
+from maac_jax.methods import default_config
+from maac_jax.runner import RunOptions, stop_on_signals
 
 KIND = "maac_jax.scalability"
 ENVS = ("ctc", "rover_tower")
@@ -63,7 +66,6 @@ def random_policy_return(config, n_episodes: int, seed: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from maac_jax.train import make_env
 
     env = make_env(config)
     length = config.episode_length
@@ -92,7 +94,7 @@ def random_policy_return(config, n_episodes: int, seed: int = 0) -> dict:
 
 # -- the experiment folder ----------------------------------------------------------------------
 def load_spec(directory) -> dict:
-    return compare.load_folder_spec(directory, "scalability.json", KIND, "scalability")
+    return comparison.load_folder_spec(directory, "scalability.json", KIND, "scalability")
 
 
 def create(directory: Path, env: str, sizes: list[dict], entries, explicit: dict, options, random_episodes: int,
@@ -100,13 +102,13 @@ def create(directory: Path, env: str, sizes: list[dict], entries, explicit: dict
     """Writes ``scalability.json`` and one comparison folder per size (all configs validated first)."""
     plans = []
     for kwargs in sizes:
-        configs = compare.entry_configs(env, entries, explicit, kwargs, log=log if not plans else (lambda s: None))
+        configs = comparison.entry_configs(env, entries, explicit, kwargs, log=log if not plans else (lambda s: None))
         plans.append((kwargs, configs))
     spec = dict(kind=KIND, env=env, methods=[e.label for e in entries], random_episodes=random_episodes,
                 sizes=[dict(label=size_label(env, k), env_kwargs=k, n_agents=n_agents_of(env, k)) for k in sizes])
     directory.mkdir(parents=True, exist_ok=True)
     for (kwargs, configs), s in zip(plans, spec["sizes"]):
-        compare.create_comparison(directory / s["label"], env, entries, configs, options)
+        comparison.create_comparison(directory / s["label"], env, entries, configs, options)
     (directory / "scalability.json").write_text(json.dumps(spec, indent=2))
     return directory
 
@@ -116,12 +118,12 @@ def print_plan(directory, log=print) -> float:
     log(f"scalability folder: {directory}")
     total = 0.0
     for s in spec["sizes"]:
-        plan = compare.estimate_comparison(Path(directory) / s["label"])
+        plan = comparison.estimate_comparison(Path(directory) / s["label"])
         for label, status, seconds in plan:
-            log(f"  {s['label']:<9} {label:<24} {status:<8} estimated {compare.format_duration(seconds)}")
+            log(f"  {s['label']:<9} {label:<24} {status:<8} estimated {comparison.format_duration(seconds)}")
             total += seconds
-    log(f"estimated run time: {compare.format_duration(total)} (a constant measured on the project's 2-core CPU "
-        f"box for MAAC on Rover-Tower, {compare.REFERENCE_SECONDS_PER_BATCH} s per 12-episode batch per seed, "
+    log(f"estimated run time: {comparison.format_duration(total)} (a constant measured on the project's 2-core CPU "
+        f"box for MAAC on Rover-Tower, {comparison.REFERENCE_SECONDS_PER_BATCH} s per 12-episode batch per seed, "
         f"scaled by each method's update work; the random-policy evaluations take seconds)")
     return total
 
@@ -131,10 +133,11 @@ def train(directory, progress: bool, tensorboard, log=print) -> None:
     for s in spec["sizes"]:
         log(f"== {s['label']} ({s['n_agents']} agents)")
         sub = Path(directory) / s["label"]
-        compare.train_comparison(sub, progress=progress, tensorboard=tensorboard, log=log)
-        compare.write_outputs(sub, log=log)
+        comparison.train_comparison(sub, progress=progress, tensorboard=tensorboard, log=log)
+        comparison.write_outputs(sub, log=log)
         if spec["env"] == "ctc" and not (sub / "random.json").exists():
-            config = compare.MAACConfig.from_dict(compare.load_comparison(sub)["entries"][0]["config"])
+            folder = comparison.load_comparison(sub)
+            config = comparison.entry_config(folder, folder["entries"][0])
             result = random_policy_return(config, spec["random_episodes"])
             (sub / "random.json").write_text(json.dumps(result, indent=2))
             log(f"random policy on {s['label']}: {result['mean']:+.3f} over {result['episodes']} episodes")
@@ -265,10 +268,12 @@ def main(argv=None) -> int:
                    help="an extra method with changed settings (see experiments.compare)")
     p.add_argument("--random-episodes", type=int, default=1200,
                    help="episodes of the uniform random policy (the CTC table's range)")
-    compare.add_host_arguments(p, "the experiment goes to OUT/scalability/<env>/<time>/")
-    add_arguments(p, default_config(env or "ctc"))
+    comparison.add_host_arguments(p, "the experiment goes to OUT/scalability/<env>/<time>/")
+    p.add_argument("--n-episodes", type=int, default=None,
+                   help=f"episodes of every method at every size (default: {RunOptions.n_episodes}; on --resume: "
+                        "extends them)")
+    add_arguments(p, default_config(env or "ctc"), every_method=True)
     args = p.parse_args(argv)
-    from maac_jax.runner import stop_on_signals
 
     directory = None
     try:
@@ -276,19 +281,19 @@ def main(argv=None) -> int:
             directory = Path(args.plot_only)
             for s in load_spec(directory)["sizes"]:
                 if (directory / s["label"] / "curves.csv").exists():
-                    compare.plot_outputs(directory / s["label"], args.smooth)
+                    comparison.plot_outputs(directory / s["label"], args.smooth)
             write_outputs(directory, finished_only=True)
             return 0
         explicit = explicit_fields(args)
         if args.resume:
-            compare.check_resume_args(args, explicit)
+            comparison.check_resume_args(args, explicit)
             directory = Path(args.resume)
             spec = load_spec(directory)
             if args.env and args.env != spec["env"]:
                 raise ValueError(f"{directory} is a scalability experiment on {spec['env']}, not {args.env}")
-            if "n_episodes" in explicit:
+            if args.n_episodes is not None:
                 for s in spec["sizes"]:
-                    compare.set_n_episodes(directory / s["label"], explicit["n_episodes"])
+                    comparison.set_n_episodes(directory / s["label"], args.n_episodes)
         else:
             if not args.env:
                 raise ValueError("give the task: ctc or rover_tower")
@@ -301,13 +306,13 @@ def main(argv=None) -> int:
                 raise ValueError(f"a size is given twice: {sizes}")
             if args.env == "rover_tower" and min(sizes) < 1:
                 raise ValueError("--pairs must be positive")
-            entries = compare.entries_from(args.methods or ["maac", "maddpg_sac"], args.variant)
+            entries = comparison.entries_from(args.methods or ["maac", "maddpg_sac"], args.variant)
             if args.env == "ctc" and ("maac" not in [e.label for e in entries] or len(entries) < 2):
                 raise ValueError("the CTC table compares maac with at least one other method: add them to --methods")
-            options = compare.RunOptions(n_seeds=args.seeds, chunk_batches=args.chunk,
-                                         checkpoint_every=args.checkpoint_every, save_buffer=args.save_buffer,
-                                         tensorboard=bool(args.tensorboard))
-            directory = compare.new_comparison_dir(args.out, "scalability", args.env)
+            options = RunOptions(n_episodes=RunOptions.n_episodes if args.n_episodes is None else args.n_episodes,
+                                 n_seeds=args.seeds, chunk_batches=args.chunk, checkpoint_every=args.checkpoint_every,
+                                 save_buffer=args.save_buffer, tensorboard=bool(args.tensorboard))
+            directory = comparison.new_comparison_dir(args.out, "scalability", args.env)
             create(directory, args.env, [size_kwargs(args.env, s, args.n_landmarks) for s in sizes], entries,
                    explicit, options, args.random_episodes)
         print_plan(directory)

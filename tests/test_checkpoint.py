@@ -10,19 +10,21 @@ import jax
 import numpy as np
 import pytest
 
-from maac_jax import MAACConfig
+from maac_jax import default_config
 from maac_jax.checkpoint import Checkpointer, CheckpointError
 from maac_jax.runner import Run, RunOptions
 
-CFG = MAACConfig(
-    env="rover_tower", env_kwargs={"n_pairs": 2, "n_landmarks": 3}, n_rollouts=3, episode_length=5,
-    n_episodes=3 * 9, buffer_size=3 * 40, batch_size=16, steps_per_update=6, num_updates=2,
+CFG = default_config(
+    "rover_tower", env_kwargs={"n_pairs": 2, "n_landmarks": 3}, n_rollouts=3, episode_length=5,
+    buffer_size=3 * 40, batch_size=16, steps_per_update=6, num_updates=2,
     pol_hidden_dim=16, critic_hidden_dim=16, attend_heads=2,
 )
+N_EPISODES = 3 * 9
 
 
 def options(**kw):
-    return RunOptions(**{**dict(n_seeds=2, chunk_batches=3, checkpoint_every=3, progress=False, plot=False), **kw})
+    return RunOptions(**{**dict(n_episodes=N_EPISODES, n_seeds=2, chunk_batches=3, checkpoint_every=3,
+                                progress=False, plot=False), **kw})
 
 
 def same(a, b):
@@ -86,7 +88,7 @@ def test_the_chunk_size_does_not_change_the_run(tmp_path, uninterrupted):
 
 
 def test_resume_extends_a_finished_run(tmp_path, uninterrupted):
-    short = Run.create(CFG.replace(n_episodes=3 * 6), options(), tmp_path / "run")
+    short = Run.create(CFG, options(n_episodes=3 * 6), tmp_path / "run")
     short.train()
     longer = Run.resume(tmp_path / "run", {"n_episodes": 3 * 9})
     longer.train()
@@ -148,7 +150,7 @@ def test_mismatched_checkpoint_is_a_clear_error(tmp_path, uninterrupted):
     run_dir = tmp_path / "run"
     shutil.copytree(uninterrupted.run_dir, run_dir)
     saved = json.loads((run_dir / "config.json").read_text())
-    saved["config"]["critic_hidden_dim"] = 32
+    saved["config"]["method"]["critic_hidden_dim"] = 32
     (run_dir / "config.json").write_text(json.dumps(saved))
     with pytest.raises(CheckpointError, match="critic_hidden_dim"):
         Run.resume(run_dir)
@@ -221,10 +223,11 @@ def test_resume_without_saved_buffer_refills_it(tmp_path, monkeypatch):
         assert np.all(match.any(axis=1)), f"a transition sampled at step {int(k)} is not from steps {start}..{int(k)}"
 
 
-def test_run_trainer_has_the_runs_config_and_length(uninterrupted):
-    # The compiled-program cache is keyed on a 1-batch config; the trainer a
-    # Run exposes must still be this run's (9 batches), not the cache key's.
+def test_run_length_is_a_host_option_outside_the_compiled_program(uninterrupted):
+    # The compiled program does not depend on the run's length: the trainer a Run
+    # exposes is the config's, and its length (9 batches) comes from the options.
     trainer = uninterrupted.trainer
     assert trainer.config == CFG
-    _, metrics = jax.eval_shape(trainer.train, jax.random.PRNGKey(0))
-    assert metrics["episode_return"].shape[0] == CFG.n_batches == 9
+    assert uninterrupted.options.n_batches(CFG) == 9
+    _, metrics = jax.eval_shape(lambda key: trainer.train(key, 9), jax.random.PRNGKey(0))
+    assert metrics["episode_return"].shape[0] == 9

@@ -114,6 +114,8 @@ class MethodSpec:
             return self.config_class.__dataclass_fields__[field].default
         if field in self.config_class.shared_defaults:
             return self.config_class.shared_defaults[field]
+        if field not in SHARED_FIELDS:
+            raise ValueError(f"method {self.name} has no field {field!r}")
         return TrainConfig.__dataclass_fields__[field].default
 
     def make_config(self, **fields) -> TrainConfig:

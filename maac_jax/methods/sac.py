@@ -40,7 +40,7 @@ class SACConfig(MethodConfig):
         on this task" (``python -m experiments.methods``).
       pi_lr: policy Adam learning rate.
       q_lr: critic Adam learning rate.
-      tau: soft target update rate (the code's 0.001; the paper says 0.005).
+      tau: soft target update rate (MAAC's code's 0.001; the paper says 0.005).
       gamma: discount.
       reward_scale: SAC reward scale (entropy temperature ``1/reward_scale``).
       critic_weight_decay: L2 decay added to the critic's gradient (Adam style).
