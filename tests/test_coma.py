@@ -16,10 +16,11 @@ implementation: tolerances ``rtol = 1e-5`` with ``atol`` 1e-5 (values) and
 
 The one place that mirrors the implementation: the actions at the final
 observation, which the update samples with its key, are drawn by calling
-the learner's ``act_exploration`` with the same key.
+the learner's ``act`` (exploring, at the update's step) with the same key.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import types
 
@@ -28,13 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import struct
 
 import maac_loops as L
-from maac_jax.config import MAACConfig, default_config
-from maac_jax.losses import Batch
-from maac_jax.methods import coma
-from maac_jax.methods.base import LEARNER_FIELDS
+from maac_jax import default_config
+from maac_jax.buffer import Batch
+from maac_jax.config import TrainConfig
+from maac_jax.methods import coma, get_method
 from maac_jax.train import make_train
 
 U = 5
@@ -49,25 +49,11 @@ def fake_env(dims=DIMS):
     return types.SimpleNamespace(n_agents=len(dims), obs_dims=dims, max_obs_dim=max(dims), n_actions=(U,) * len(dims))
 
 
-def coma_config(**kw) -> MAACConfig:
-    base = dict(env="coop_nav", method="coma", n_rollouts=R, episode_length=T, n_episodes=R,
-                pol_hidden_dim=8, critic_hidden_dim=8, num_updates=1, pi_lr=0.0005, q_lr=0.0005)
-    return MAACConfig(**{**base, **kw})
-
-
-@struct.dataclass
-class LearnerState:
-    """The learner fields of ``TrainState``, enough for ``update_iteration``."""
-
-    policy_params: object
-    policy_stats: object
-    target_policy_params: object
-    target_policy_stats: object
-    critic_params: object
-    target_critic_params: object
-    policy_opt: object
-    critic_opt: object
-    extra: object
+def coma_config(**kw) -> TrainConfig:
+    """A COMA run's config from flat fields (shared and COMA's own)."""
+    base = dict(env="coop_nav", n_rollouts=R, episode_length=T, pol_hidden_dim=8, critic_hidden_dim=8,
+                num_updates=1, pi_lr=0.0005, q_lr=0.0005)
+    return get_method("coma").make_config(**{**base, **kw})
 
 
 class FakeData:
@@ -220,6 +206,7 @@ def torch_rmsprop(params, grads, square_avg, lr):
 
 def loop_update(config, state, batch, final_actions, k):
     """One COMA iteration as pymarl's ``COMALearner.train`` runs it, in numpy loops."""
+    config = config.method  # COMA's own settings (the TrainConfig's method config)
     eps = max(config.epsilon_finish, config.epsilon_start - (config.epsilon_start - config.epsilon_finish)
               / config.epsilon_anneal_steps * (k // T) * T * R)
     obs, actions = np.asarray(batch.obs, np.float64), np.asarray(batch.action)
@@ -257,8 +244,8 @@ def loop_update(config, state, batch, final_actions, k):
     pp, _ = torch_rmsprop(pp, pgrads, jax.tree.map(np.zeros_like, pp), config.pi_lr)
     stats = dict(input_norm=L.running_stats(L.to64(state.policy_stats["input_norm"]), flat(obs)))
 
-    updates = int(state.extra["critic_updates"]) + T
-    last = int(state.extra["last_target_update"])
+    updates = int(state.critic_updates) + T
+    last = int(state.last_target_update)
     refresh = (updates - last) / config.target_update_interval >= 1.0  # pymarl's test
     target = cp if refresh else target_p
     metrics = {name: np.mean(v) for name, v in log.items()}
@@ -279,17 +266,17 @@ def learner(**kw):
     return config, lrn._replace(init=jax.jit(lrn.init))  # eager initialisation is slow on a loaded CPU
 
 
-def initial_state(lrn, seed, critic_scale=1.0):
-    fields = lrn.init(*jax.random.split(jax.random.PRNGKey(seed)))
-    shapes = jax.eval_shape(lambda: fields["critic_params"])
+def initial_state(lrn, seed, critic_scale=1.0) -> coma.COMAState:
+    state = lrn.init(*jax.random.split(jax.random.PRNGKey(seed)))
+    shapes = jax.eval_shape(lambda: state.critic_params)
     rng = np.random.default_rng(seed)
-    fields["critic_params"] = jax.tree.map(jnp.asarray, random_critic(shapes, rng, scale=critic_scale))
-    fields["target_critic_params"] = jax.tree.map(jnp.asarray, random_critic(shapes, rng, scale=critic_scale))
-    stats = fields["policy_stats"]
-    fields["policy_stats"] = dict(input_norm=dict(
+    critic = jax.tree.map(jnp.asarray, random_critic(shapes, rng, scale=critic_scale))
+    target = jax.tree.map(jnp.asarray, random_critic(shapes, rng, scale=critic_scale))
+    stats = state.policy_stats
+    stats = dict(input_norm=dict(
         mean=jnp.asarray(rng.normal(size=stats["input_norm"]["mean"].shape) * 0.1, jnp.float32),
         var=jnp.asarray(rng.uniform(0.5, 1.5, size=stats["input_norm"]["var"].shape), jnp.float32)))
-    return LearnerState(**fields)
+    return state.replace(critic_params=critic, target_critic_params=target, policy_stats=stats)
 
 
 def tree_close(a, b, **tol):
@@ -307,31 +294,32 @@ def test_shapes(hidden):
     obs = jnp.zeros((7, A, D))
     actions = jnp.zeros((7, A), jnp.int32)
     chex.assert_shape(coma.critic_inputs(obs, actions, U), (7, A, A * D + A * U + A))
-    fields = jax.eval_shape(lrn.init, jax.random.PRNGKey(0), jax.random.PRNGKey(1))
-    chex.assert_shape(fields["critic_params"]["fc1"]["kernel"], (A * D + A * U + A, hidden))
-    chex.assert_shape(fields["critic_params"]["fc3"]["kernel"], (hidden, U))
-    assert fields["target_policy_params"] is None and fields["target_policy_stats"] is None
-    q = jax.eval_shape(lambda p: lrn.critic.apply({"params": p}, obs, actions), fields["critic_params"])
+    state = jax.eval_shape(lrn.init, jax.random.PRNGKey(0), jax.random.PRNGKey(1))
+    assert isinstance(state, coma.COMAState)
+    chex.assert_shape(state.critic_params["fc1"]["kernel"], (A * D + A * U + A, hidden))
+    chex.assert_shape(state.critic_params["fc3"]["kernel"], (hidden, U))
+    # no target policies
+    assert not {f.name for f in dataclasses.fields(state)} & {"target_policy_params", "target_policy_stats"}
+    critic, policy = lrn.networks["critic"], lrn.networks["policy"]
+    q = jax.eval_shape(lambda p: critic.apply({"params": p}, obs, actions), state.critic_params)
     chex.assert_shape(q, (7, A, U))
     chex.assert_shape(coma.floored_probs(jnp.zeros((7, A, U)), 0.1), (7, A, U))
     chex.assert_shape(coma.counterfactual_baseline(jnp.zeros((7, A, U)), jnp.zeros((7, A, U))), (7, A))
     chex.assert_shape(coma.td_lambda_targets(jnp.zeros((T, R, A)), jnp.zeros((T + 1, R, A)), 0.9, 0.8), (T, R, A))
     chex.assert_shape(coma.epsilon_at(config, 3), ())
     for k in (0, 1):
-        chex.assert_shape(jax.eval_shape(lambda f: lrn.act_exploration(
-            f["policy_params"], f["policy_stats"], jnp.zeros((R, A, D)), jax.random.PRNGKey(0), k), fields), (R, A))
-        chex.assert_shape(jax.eval_shape(lambda f: lrn.act(
-            f["policy_params"], f["policy_stats"], jnp.zeros((4, R, A, D)), jax.random.PRNGKey(0), bool(k)), fields),
-            (4, R, A))
-    closs = coma.make_critic_step_loss(lrn.critic)
-    loss, (q_all, q) = jax.eval_shape(closs, fields["critic_params"], obs, actions, jnp.zeros((7, A)))
+        chex.assert_shape(jax.eval_shape(lambda st: lrn.act(
+            st, jnp.zeros((R, A, D)), jax.random.PRNGKey(0), True, k), state), (R, A))
+        chex.assert_shape(jax.eval_shape(lambda st: lrn.act(
+            st, jnp.zeros((4, R, A, D)), jax.random.PRNGKey(0), not bool(k)), state), (4, R, A))
+    closs = coma.make_critic_step_loss(critic)
+    loss, (q_all, q) = jax.eval_shape(closs, state.critic_params, obs, actions, jnp.zeros((7, A)))
     chex.assert_shape([loss, q_all, q], [(), (7, A, U), (7, A)])
-    ploss = coma.make_policy_loss(lrn.policy)
-    loss, (stats, aux) = jax.eval_shape(ploss, fields["policy_params"], fields["policy_stats"], obs, actions,
+    ploss = coma.make_policy_loss(policy)
+    loss, (stats, aux) = jax.eval_shape(ploss, state.policy_params, state.policy_stats, obs, actions,
                                         jnp.zeros((7, A, U)), 0.1)
     chex.assert_shape([loss, aux["advantage"], aux["entropy"], stats["input_norm"]["mean"]],
                       [(), (7, A), (A,), (A, D)])
-    state = jax.eval_shape(lambda f: LearnerState(**f), fields)
     batch = Batch(obs=jnp.zeros((T, R, A, D)), action=jnp.zeros((T, R, A), jnp.int32),
                   reward=jnp.zeros((T, R, A)), next_obs=jnp.zeros((T, R, A, D)))
     new, metrics = jax.eval_shape(lambda s: lrn.update_iteration(s, FakeData(batch, T - 1), jax.random.PRNGKey(0)),
@@ -388,17 +376,18 @@ def test_epsilon_schedule():
 def test_exploration_floor_frequencies():
     # Very peaked policies: the other actions are drawn with probability eps (U - 1) / U, eps = 0.5 at k = 0.
     config, lrn = learner()
-    fields = lrn.init(*jax.random.split(jax.random.PRNGKey(1)))
-    params = jax.tree.map(jnp.array, fields["policy_params"])
+    state = lrn.init(*jax.random.split(jax.random.PRNGKey(1)))
+    params = jax.tree.map(jnp.array, state.policy_params)
     params["fc3"]["bias"] = params["fc3"]["bias"].at[:, 2].set(100.0)
+    state = state.replace(policy_params=params)
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(2000, A, D)), jnp.float32)
-    acts = np.asarray(jax.jit(lrn.act_exploration)(params, fields["policy_stats"], obs, jax.random.PRNGKey(2), 0))
+    act = jax.jit(lrn.act, static_argnums=3)
+    acts = np.asarray(act(state, obs, jax.random.PRNGKey(2), True, 0))  # exploring at step 0
     other = np.mean(acts != 2)
     assert abs(other - 0.5 * 4 / 5) < 0.03, other  # 3.4 standard deviations of 6000 draws
-    act = jax.jit(lrn.act, static_argnums=4)
-    greedy = np.asarray(act(params, fields["policy_stats"], obs, jax.random.PRNGKey(2), True))
+    greedy = np.asarray(act(state, obs, jax.random.PRNGKey(2), False))
     assert np.all(greedy == 2)
-    unfloored = np.asarray(act(params, fields["policy_stats"], obs, jax.random.PRNGKey(2), False))
+    unfloored = np.asarray(act(state, obs, jax.random.PRNGKey(2), True))  # a sample of the policies (no step)
     assert np.mean(unfloored != 2) < 1e-3
 
 
@@ -408,35 +397,36 @@ def test_exploration_floor_frequencies():
 
 def test_critic_forward_against_loops():
     config, lrn = learner()
+    critic = lrn.networks["critic"]
     rng = np.random.default_rng(3)
-    shapes = jax.eval_shape(lrn.init, jax.random.PRNGKey(0), jax.random.PRNGKey(1))["critic_params"]
+    shapes = jax.eval_shape(lrn.init, jax.random.PRNGKey(0), jax.random.PRNGKey(1)).critic_params
     p = random_critic(shapes, rng)
     batch = random_batch(rng)
     obs, actions = batch.obs[0], batch.action[0]
-    got = lrn.critic.apply({"params": p}, obs, actions)
+    got = critic.apply({"params": p}, obs, actions)
     want = np.asarray(loop_critic(np, L.to64(p), np.asarray(obs, np.float64), np.asarray(actions)))
     np.testing.assert_allclose(got, want, **VALUE_TOL)
     # Agent i's own action is not an input: changing it leaves Q_i unchanged, changing another's changes it.
     flipped = actions.at[:, 0].set((actions[:, 0] + 1) % U)
-    q2 = lrn.critic.apply({"params": p}, obs, flipped)
+    q2 = critic.apply({"params": p}, obs, flipped)
     np.testing.assert_array_equal(q2[:, 0], got[:, 0])
     assert np.all(np.abs(np.asarray(q2[:, 1:] - got[:, 1:])) > 0)
     # A padded observation entry is not read at initialisation.
-    init = lrn.init(*jax.random.split(jax.random.PRNGKey(0)))["critic_params"]
+    init = lrn.init(*jax.random.split(jax.random.PRNGKey(0))).critic_params
     junk = obs.at[:, 2, DIMS[2]:].set(7.0)
-    np.testing.assert_array_equal(lrn.critic.apply({"params": init}, junk, actions),
-                                  lrn.critic.apply({"params": init}, obs, actions))
+    np.testing.assert_array_equal(critic.apply({"params": init}, junk, actions),
+                                  critic.apply({"params": init}, obs, actions))
 
 
 def test_critic_step_loss_and_grad_against_loops():
     config, lrn = learner()
     rng = np.random.default_rng(4)
-    shapes = jax.eval_shape(lrn.init, jax.random.PRNGKey(0), jax.random.PRNGKey(1))["critic_params"]
+    shapes = jax.eval_shape(lrn.init, jax.random.PRNGKey(0), jax.random.PRNGKey(1)).critic_params
     p = random_critic(shapes, rng)
     batch = random_batch(rng)
     targets = jnp.asarray(rng.normal(size=(R, A)), jnp.float32)
     obs, actions = batch.obs[1], batch.action[1]
-    (loss, _), grads = jax.value_and_grad(coma.make_critic_step_loss(lrn.critic), has_aux=True)(
+    (loss, _), grads = jax.value_and_grad(coma.make_critic_step_loss(lrn.networks["critic"]), has_aux=True)(
         p, obs, actions, targets)
     want = loop_critic_step_loss(np, L.to64(p), np.asarray(obs, np.float64), np.asarray(actions),
                                  np.asarray(targets, np.float64))
@@ -452,7 +442,7 @@ def test_policy_loss_and_grad_against_loops():
     obs = batch.obs.reshape((-1, A, D))
     actions = batch.action.reshape((-1, A))
     q_all = jnp.asarray(rng.normal(size=(obs.shape[0], A, U)) * 3, jnp.float32)
-    (loss, (stats, aux)), grads = jax.value_and_grad(coma.make_policy_loss(lrn.policy), has_aux=True)(
+    (loss, (stats, aux)), grads = jax.value_and_grad(coma.make_policy_loss(lrn.networks["policy"]), has_aux=True)(
         state.policy_params, state.policy_stats, obs, actions, q_all, 0.3)
     obs64, q64 = np.asarray(obs, np.float64), np.asarray(q_all, np.float64)
     want = loop_policy_loss(L.to64(state.policy_params), obs64, np.asarray(actions), q64, 0.3)
@@ -470,14 +460,14 @@ def test_update_iteration_against_loops(clip):
     batch = random_batch(rng)
     k, key = 3 * T + T - 1, jax.random.PRNGKey(7)  # the fourth batch's last step: epsilon 0.5 - 0.49 * 18 / 50
     new, metrics = jax.jit(lambda s, b: lrn.update_iteration(s, FakeData(b, k), key))(state, batch)
-    final_actions = np.asarray(lrn.act_exploration(state.policy_params, state.policy_stats, batch.next_obs[-1], key, k))
+    final_actions = np.asarray(lrn.act(state, batch.next_obs[-1], key, True, k))
     want, want_metrics = loop_update(config, state, batch, final_actions, k)
     tree_close(new.critic_params, want["critic_params"], **GRAD_TOL)
     tree_close(new.policy_params, want["policy_params"], **GRAD_TOL)
     tree_close(new.policy_stats, want["policy_stats"], **VALUE_TOL)
     tree_close(new.target_critic_params, want["target_critic_params"], **GRAD_TOL)
-    assert int(new.extra["critic_updates"]) == want["critic_updates"] == T
-    assert int(new.extra["last_target_update"]) == want["last_target_update"] == T  # refreshed: 3 >= 3
+    assert int(new.critic_updates) == want["critic_updates"] == T
+    assert int(new.last_target_update) == want["last_target_update"] == T  # refreshed: 3 >= 3
     for name, value in want_metrics.items():
         np.testing.assert_allclose(metrics[name], value, **VALUE_TOL, err_msg=name)
     np.testing.assert_allclose(metrics["epsilon"], 0.5 - 0.49 * 18 / 50, rtol=1e-6)
@@ -501,7 +491,7 @@ def test_target_refresh_interval():
         assert same_as_critic != unchanged
         refreshed.append(same_as_critic)
     assert refreshed == [False, False, True, False, False, True, False, False, True]
-    assert int(state.extra["critic_updates"]) == 27 and int(state.extra["last_target_update"]) == 27
+    assert int(state.critic_updates) == 27 and int(state.last_target_update) == 27
 
 
 # ----------------------------------------------------------------------------
@@ -512,7 +502,7 @@ def test_trainer_update_reads_the_batch_just_collected():
     # The trainer's buffer for COMA holds one episode batch; the Data it hands the update at the batch's
     # last step is that batch: older contents (here NaN) are never read.
     config = default_config("rover_tower", method="coma", env_kwargs={"n_pairs": 2, "n_landmarks": 3},
-                            n_rollouts=R, episode_length=T, n_episodes=R * 3, pol_hidden_dim=8, critic_hidden_dim=8)
+                            n_rollouts=R, episode_length=T, pol_hidden_dim=8, critic_hidden_dim=8)
     trainer = make_train(config)
     assert trainer.buffer.steps == T  # not the 1e6-transition default
     assert trainer.learner.on_policy and config.num_updates == 1 and config.buffer_size == 1_000_000
@@ -530,9 +520,10 @@ def test_trainer_update_reads_the_batch_just_collected():
     key = jax.random.PRNGKey(3)
     got, got_metrics = jax.jit(trainer.update_iteration)(state, 2 * T - 1, key)
     want, want_metrics = jax.jit(lambda s, b: trainer.learner.update_iteration(s, FakeData(b, 2 * T - 1), key))(
-        state, batch)
-    for name in ("critic_params", "policy_params", "policy_stats", "target_critic_params", "extra"):
-        tree_close(getattr(got, name), getattr(want, name), rtol=1e-6, atol=1e-7)
+        state.learner, batch)
+    for name in ("critic_params", "policy_params", "policy_stats", "target_critic_params", "critic_updates",
+                 "last_target_update"):
+        tree_close(getattr(got.learner, name), getattr(want, name), rtol=1e-6, atol=1e-7)
     for name in trainer.metric_names:
         assert np.all(np.isfinite(np.asarray(got_metrics[name]))), name
         np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-6, atol=1e-7)

@@ -12,7 +12,7 @@ the parameters).
 The sampled actions (``a'`` of the target policies in the critic loss, ``a``
 of the current policies in the policy loss) depend on a PRNG key; the
 transcription obtains them by calling ``jax.random.categorical`` with the
-same key on its own logits ``[B, A, U]``, as ``losses.sample_actions`` does
+same key on its own logits ``[B, A, U]``, as ``methods.sac.sample_actions`` does
 (the one place that mirrors the implementation).  The update-iteration test
 instead replaces ``jax.random.categorical`` by a fixed Gumbel-argmax.
 """
@@ -28,18 +28,21 @@ import optax
 import pytest
 
 import maac_loops as L
-from maac_jax.config import MAACConfig
-from maac_jax.losses import Batch, LossConfig, make_losses, sample_actions
-from maac_jax.networks import SHARED_CRITIC_PARAMS, AttentionCritic, Policies
-from maac_jax.train import (TrainState, make_train, per_agent_clip, per_agent_norm, scale_shared,
-                            torch_clip_by_global_norm)
+from maac_jax.buffer import Batch
+from maac_jax.config import TrainConfig
+from maac_jax.methods.maac import SHARED_CRITIC_PARAMS, AttentionCritic, MAACConfig, attention_regulariser
+from maac_jax.methods.sac import LossConfig, make_losses, sample_actions, scale_shared
+from maac_jax.networks import Policies
+from maac_jax.optim import per_agent_clip, per_agent_norm, torch_clip_by_global_norm
+from maac_jax.train import TrainState, make_train
 
 U = 5
 COOP = (18,) * 3
 CTC = (86,) * 6 + (84,) * 2
 VALUE_TOL = dict(rtol=1e-5, atol=1e-5)
 GRAD_TOL = dict(rtol=1e-5, atol=1e-6)
-CFG = LossConfig()  # gamma 0.99, reward scale 100, attention and policy regularisers 1e-3
+CFG = LossConfig()  # gamma 0.99, reward scale 100, policy regulariser 1e-3
+ATTEND_REG = 1e-3  # MAAC's attention regulariser, passed to make_losses explicitly
 
 SIZES = {
     "coop-h16x2": (COOP, 16, 2),
@@ -57,7 +60,8 @@ class Setup:
         self.policy = Policies(obs_dims=dims, n_actions=U, hidden_dim=hidden)
         self.critic = AttentionCritic(obs_dims=dims, n_actions=U, hidden_dim=hidden, attend_heads=heads,
                                       uniform_attention=uniform)
-        self.critic_loss, self.policy_loss = make_losses(self.policy, self.critic, CFG)
+        self.critic_loss, self.policy_loss = make_losses(self.policy, self.critic, CFG,
+                                                         *attention_regulariser(ATTEND_REG))
         obs = jnp.zeros((2, self.n, self.width))
         self.critic_shapes = jax.eval_shape(self.critic.init, jax.random.PRNGKey(0), obs,
                                             jnp.zeros((2, self.n), jnp.int32))["params"]
@@ -68,7 +72,7 @@ class Setup:
         self.policy_grad_wrt_critic = jax.jit(jax.grad(lambda *a: self.policy_loss(*a)[0], argnums=2))
 
     def sample(self, key, policy_params, obs):
-        """Actions drawn as ``losses.sample_actions`` draws them, from the transcription's logits.
+        """Actions drawn as ``sac.sample_actions`` draws them, from the transcription's logits.
 
         Training-mode logits ``[B, A, U]`` (float64, rounded to float32) and
         ``jax.random.categorical(key, logits, axis=-1)``.
@@ -118,14 +122,14 @@ def loop_critic_loss_and_grad(s: Setup, cp, tcp, tpp, batch: Batch, next_actions
                           np.asarray(batch.next_obs, np.float64), next_actions, s.dims, U, s.heads, CFG.gamma,
                           CFG.reward_scale, s.uniform)
     obs = np.asarray(batch.obs, np.float64)
-    loss = L.critic_loss(np, L.to64(cp), obs, batch.action, ys, s.dims, U, s.heads, CFG.attend_reg, s.uniform)
+    loss = L.critic_loss(np, L.to64(cp), obs, batch.action, ys, s.dims, U, s.heads, ATTEND_REG, s.uniform)
     q, _, _, _ = L.critic_forward(np, L.to64(cp), obs, batch.action, s.dims, U, s.heads, s.uniform)
     mse = [np.mean((q[i] - ys[i]) ** 2) for i in range(s.n)]
     if not with_grad:
         return loss, mse, None
     with jax.enable_x64(True):  # data as arguments: as closure constants XLA would fold the encoders slowly
         grad = jax.jit(jax.grad(lambda p, o, a, y: L.critic_loss(jnp, p, o, a, y, s.dims, U, s.heads,
-                                                                 CFG.attend_reg, s.uniform)))(
+                                                                 ATTEND_REG, s.uniform)))(
             L.to64(cp), obs, batch.action, ys)
         grad = jax.tree.map(np.asarray, grad)
     return loss, mse, grad
@@ -293,7 +297,7 @@ def test_scale_shared_divides_exactly_the_shared_groups():
     assert set(SHARED_CRITIC_PARAMS) == {"sa_encoder", "key", "selector", "value", "value_bias"}
     assert set(s.critic_shapes) == set(SHARED_CRITIC_PARAMS) | {"state_encoder", "head_fc1", "head_fc2"}
     g = _random_tree(s.critic_shapes, np.random.default_rng(0))
-    out = scale_shared(g, s.n)
+    out = scale_shared(g, s.n, SHARED_CRITIC_PARAMS)
     for path, x in L.tree_leaves(g):
         y = out
         for k in path:
@@ -341,17 +345,18 @@ def test_critic_and_policy_optimisers_are_torch_adam():
     # three steps of the chains make_train builds (the Trainer's, with settings
     # other than the defaults) against torch.optim.Adam written out by hand
     clip_per_agent, policy_clip, q_lr, pi_lr, wd_critic = 7.0, 0.3, 2e-3, 5e-4, 2e-3
-    config = MAACConfig(env="coop_nav", n_rollouts=2, n_episodes=2, episode_length=25, buffer_size=100,
-                        batch_size=32, pol_hidden_dim=16, critic_hidden_dim=16, attend_heads=2,
-                        critic_clip_per_agent=clip_per_agent, policy_clip=policy_clip, q_lr=q_lr, pi_lr=pi_lr,
-                        critic_weight_decay=wd_critic)
+    config = TrainConfig(method=MAACConfig(pol_hidden_dim=16, critic_hidden_dim=16, attend_heads=2,
+                                           critic_clip_per_agent=clip_per_agent, policy_clip=policy_clip, q_lr=q_lr,
+                                           pi_lr=pi_lr, critic_weight_decay=wd_critic),
+                         env="coop_nav", n_rollouts=2, episode_length=25, buffer_size=100, batch_size=32)
     trainer = make_train(config, check_memory=False)
     s = setup(tuple(trainer.env.obs_dims), 16, 2)
     rng = np.random.default_rng(3)
     n = s.n
     assert n == trainer.env.n_agents == 3
-    for tx, params, clip, wd, lr in ((trainer.critic_tx, s.critic_params(4), "global", wd_critic, q_lr),
-                                     (trainer.policy_tx, s.policy_params(5), "agent", 0.0, pi_lr)):
+    optimizers = trainer.learner.optimizers
+    for tx, params, clip, wd, lr in ((optimizers["critic"], s.critic_params(4), "global", wd_critic, q_lr),
+                                     (optimizers["policy"], s.policy_params(5), "agent", 0.0, pi_lr)):
         shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
         opt = tx.init(params)
         update = jax.jit(tx.update)
@@ -390,8 +395,9 @@ def test_update_iteration_matches_hand_written_steps(monkeypatch):
     soft target updates.
     """
     n_batch, tau = 32, 0.1
-    config = MAACConfig(env="coop_nav", n_rollouts=2, n_episodes=2, episode_length=25, buffer_size=100,
-                        batch_size=n_batch, pol_hidden_dim=16, critic_hidden_dim=16, attend_heads=2, tau=tau)
+    config = TrainConfig(method=MAACConfig(pol_hidden_dim=16, critic_hidden_dim=16, attend_heads=2, tau=tau),
+                         env="coop_nav", n_rollouts=2, episode_length=25, buffer_size=100, batch_size=n_batch)
+    m = config.method
     trainer = make_train(config, check_memory=False)
     n = trainer.env.n_agents
     s = setup(tuple(trainer.env.obs_dims), 16, 2)
@@ -407,14 +413,16 @@ def test_update_iteration_matches_hand_written_steps(monkeypatch):
 
     shapes = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     state = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes)  # zero optimiser moments and counts
-    state = state.replace(critic_params=s.critic_params(43, 2.5), target_critic_params=s.critic_params(44, 2.5),
-                          policy_params=s.policy_params(45), target_policy_params=s.policy_params(46),
-                          policy_stats=s.stats(47), target_policy_stats=s.stats(48))
+    state = state.replace(learner=state.learner.replace(
+        critic_params=s.critic_params(43, 2.5), target_critic_params=s.critic_params(44, 2.5),
+        policy_params=s.policy_params(45), target_policy_params=s.policy_params(46),
+        policy_stats=s.stats(47), target_policy_stats=s.stats(48)))
     assert isinstance(state, TrainState)
     iteration = jax.jit(trainer.update_iteration)
-    critic_loss, policy_loss = make_losses(trainer.policy, trainer.critic, LossConfig(
-        gamma=config.gamma, reward_scale=config.reward_scale, attend_reg=config.attend_reg,
-        policy_reg=config.policy_reg))
+    critic_loss, policy_loss = make_losses(
+        trainer.learner.networks["policy"], trainer.learner.networks["critic"],
+        LossConfig(gamma=m.gamma, reward_scale=m.reward_scale, policy_reg=m.policy_reg),
+        *attention_regulariser(m.attend_reg))
     critic_grad = jax.jit(jax.grad(lambda *a: critic_loss(*a)[0]))
     policy_grad = jax.jit(jax.grad(lambda *a: policy_loss(*a)[0]))
 
@@ -422,41 +430,42 @@ def test_update_iteration_matches_hand_written_steps(monkeypatch):
     clipped = []
     for it in range(2):
         new_state, metrics = iteration(state, 0, jax.random.PRNGKey(100 + it))
+        old, new = state.learner, new_state.learner
         key = jax.random.PRNGKey(0)  # unused by the fake sampler
         # critic: loss gradient -> shared parts / N -> torch clip to 10 N -> + 1e-3 p -> Adam
-        g = critic_grad(state.critic_params, state.target_critic_params,
-                        {"params": state.target_policy_params, "batch_stats": state.target_policy_stats}, batch, key)
+        g = critic_grad(old.critic_params, old.target_critic_params,
+                        {"params": old.target_policy_params, "batch_stats": old.target_policy_stats}, batch, key)
         g = L.to64(g)
         g = {k: (L.tree_map(lambda x: x / n, v) if k in ("sa_encoder", "key", "selector", "value", "value_bias")
                  else v) for k, v in g.items()}
         g, norm = L.torch_clip(g, 10.0 * n)
         clipped.append(norm > 10.0 * n)
         np.testing.assert_allclose(metrics["critic_grad_norm"], norm, rtol=1e-5)
-        ref_critic, critic_adam = L.torch_adam(L.to64(state.critic_params), g, critic_adam, lr=config.q_lr,
+        ref_critic, critic_adam = L.torch_adam(L.to64(old.critic_params), g, critic_adam, lr=m.q_lr,
                                                weight_decay=1e-3)
-        assert_trees_close(new_state.critic_params, ref_critic, f"iteration {it + 1} critic", rtol=1e-6, atol=1e-7)
+        assert_trees_close(new.critic_params, ref_critic, f"iteration {it + 1} critic", rtol=1e-6, atol=1e-7)
         # policies: on the updated critic; per-policy clip 0.5 -> Adam
-        gp = L.to64(policy_grad(state.policy_params, state.policy_stats, new_state.critic_params, batch.obs, key))
+        gp = L.to64(policy_grad(old.policy_params, old.policy_stats, new.critic_params, batch.obs, key))
         gp, norms = L.torch_clip_per_agent(gp, 0.5)
         assert np.any(norms > 0.5) and np.any(norms < 0.5)  # both sides of the per-policy clip
         np.testing.assert_allclose(metrics["policy_grad_norm"], norms, rtol=1e-5)
-        ref_policy, policy_adam = L.torch_adam(L.to64(state.policy_params), gp, policy_adam, lr=config.pi_lr)
-        assert_trees_close(new_state.policy_params, ref_policy, f"iteration {it + 1} policy", rtol=1e-6, atol=1e-7)
-        ref_stats = L.running_stats(L.to64(state.policy_stats["input_norm"]), batch.obs)
-        assert_trees_close(new_state.policy_stats["input_norm"], ref_stats, "running stats", **VALUE_TOL)
+        ref_policy, policy_adam = L.torch_adam(L.to64(old.policy_params), gp, policy_adam, lr=m.pi_lr)
+        assert_trees_close(new.policy_params, ref_policy, f"iteration {it + 1} policy", rtol=1e-6, atol=1e-7)
+        ref_stats = L.running_stats(L.to64(old.policy_stats["input_norm"]), batch.obs)
+        assert_trees_close(new.policy_stats["input_norm"], ref_stats, "running stats", **VALUE_TOL)
         # soft target updates towards the new networks
         for name, src in (("target_critic_params", "critic_params"), ("target_policy_params", "policy_params")):
-            ref = L.tree_map(lambda t, p: (1 - tau) * t + tau * p, L.to64(getattr(state, name)),
-                             L.to64(getattr(new_state, src)))
-            assert_trees_close(getattr(new_state, name), ref, name, rtol=1e-6, atol=1e-7)
+            ref = L.tree_map(lambda t, p: (1 - tau) * t + tau * p, L.to64(getattr(old, name)),
+                             L.to64(getattr(new, src)))
+            assert_trees_close(getattr(new, name), ref, name, rtol=1e-6, atol=1e-7)
         assert int(new_state.n_updates) == it + 1
         state = new_state
     assert all(clipped)
 
     # rollouts act on the running statistics (eval-mode batch norm)
-    greedy = jax.jit(trainer.act, static_argnames="greedy")(state.policy_params, state.policy_stats, batch.obs,
-                                                            jax.random.PRNGKey(0), greedy=True)
+    greedy = jax.jit(trainer.act, static_argnames="explore")(state.learner, batch.obs, jax.random.PRNGKey(0),
+                                                             explore=False)
     chex.assert_shape(greedy, (n_batch, n))
-    logits = L.policy_logits(np, L.to64(state.policy_params), np.asarray(batch.obs, np.float64), s.dims,
-                             stats=L.to64(state.policy_stats["input_norm"]))
+    logits = L.policy_logits(np, L.to64(state.learner.policy_params), np.asarray(batch.obs, np.float64), s.dims,
+                             stats=L.to64(state.learner.policy_stats["input_norm"]))
     np.testing.assert_array_equal(greedy, np.argmax(np.stack(logits, axis=1), axis=-1))

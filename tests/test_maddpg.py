@@ -16,12 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from maac_jax.config import MAACConfig, default_config
-from maac_jax.losses import Batch
-from maac_jax.methods.maddpg import (gumbel_noise, gumbel_straight_through, make_losses, make_networks,
-                                     onehot_from_logits, take)
+from maac_jax import default_config
+from maac_jax.buffer import Batch
+from maac_jax.environment import make_env
+from maac_jax.methods import get_method
+from maac_jax.methods.maddpg import (DDPGConfig, MADDPGConfig, gumbel_noise, gumbel_straight_through, make_losses,
+                                     make_networks, onehot_from_logits, take)
 from maac_jax.methods.sizing import param_counts, resolve_sizes
-from maac_jax.train import make_env, make_train
+from maac_jax.train import make_train
 
 U, B = 5, 8
 DIMS = (6, 6, 4)
@@ -31,7 +33,9 @@ GRAD_TOL = dict(rtol=1e-5, atol=1e-6)
 
 
 def config(method="maddpg", **kw):
-    return MAACConfig(method=method, pol_hidden_dim=8, critic_hidden_dim=8, **kw)
+    """The method's own config (what make_networks / make_losses read)."""
+    cls = {"maddpg": MADDPGConfig, "ddpg": DDPGConfig}[method]
+    return cls(pol_hidden_dim=8, critic_hidden_dim=8, **kw)
 
 
 def setup(method, other_actions="current", seed=0):
@@ -189,19 +193,17 @@ def test_learner_shapes_at_default_sizes(method):
     """ctc (8 agents, observations 86/84), the default policy and the matched critic size."""
     cfg = default_config("ctc", method=method)
     env = make_env(cfg)
-    cfg = resolve_sizes(cfg, env)
-    from maac_jax.methods import get_method
+    cfg = resolve_sizes(cfg)
 
     learner = get_method(method).build(cfg, env)
     shapes = jax.eval_shape(learner.init, jax.random.PRNGKey(0), jax.random.PRNGKey(1))
     w = sum(env.obs_dims) + 8 * U if method == "maddpg" else 86 + U
-    chex.assert_shape(shapes["critic_params"]["fc1"]["kernel"], (8, w, cfg.critic_hidden_dim))
-    chex.assert_shape(shapes["policy_params"]["fc1"]["kernel"], (8, 86, 128))
-    chex.assert_shape(shapes["policy_stats"]["input_norm"]["mean"], (8, 86))
-    chex.assert_shape(shapes["critic_opt"][1][0].count, (8,))  # one Adam per agent
+    chex.assert_shape(shapes.critic_params["fc1"]["kernel"], (8, w, cfg.method.critic_hidden_dim))
+    chex.assert_shape(shapes.policy_params["fc1"]["kernel"], (8, 86, 128))
+    chex.assert_shape(shapes.policy_stats["input_norm"]["mean"], (8, 86))
+    chex.assert_shape(shapes.critic_opt[1][0].count, (8,))  # one Adam per agent
     obs = jax.ShapeDtypeStruct((4, 8, 86), jnp.float32)
-    acts = jax.eval_shape(lambda p, s, o: learner.act(p, s, o, jax.random.PRNGKey(0)),
-                          shapes["policy_params"], shapes["policy_stats"], obs)
+    acts = jax.eval_shape(lambda st, o: learner.act(st, o, jax.random.PRNGKey(0), True), shapes, obs)
     chex.assert_shape(acts, (4, 8))
 
 
@@ -288,13 +290,13 @@ def test_gumbel_straight_through_hand_worked():
 
 
 TINY = dict(env="rover_tower", env_kwargs={"n_pairs": 2, "n_landmarks": 3}, n_rollouts=3, episode_length=5,
-            n_episodes=3 * 9, buffer_size=3 * 40, batch_size=16, steps_per_update=6, num_updates=2,
+            buffer_size=3 * 40, batch_size=16, steps_per_update=6, num_updates=2,
             pol_hidden_dim=16, critic_hidden_dim=16)
 
 
 def filled(method, **kw):
     """A tiny trainer, its state with 10 steps of random transitions in the buffer, and k."""
-    tr = make_train(MAACConfig(method=method, **{**TINY, **kw}))
+    tr = make_train(get_method(method).make_config(**{**TINY, **kw}))
     state = tr.init(jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     n, width = tr.env.n_agents, tr.env.max_obs_dim
@@ -319,40 +321,42 @@ def test_agents_update_in_order(rule):
     agent_keys = [jax.random.split(kk) for kk in jax.random.split(key, n)]
     sample = jax.jit(lambda buf, ks: tr.buffer.sample(buf, ks, k, 16, True))
     batches = [sample(state.buffer, ks) for ks, _ in agent_keys]
-    losses = make_losses(tr.config, make_networks(tr.config, tr.env.obs_dims, U, True), rule)
+    m = tr.config.method
+    losses = make_losses(m, make_networks(m, tr.env.obs_dims, U, True), rule)
+    old, upd = state.learner, new.learner
 
     @jax.jit
     def loss_1(pp):  # agent 1's policy loss with the policies pp, its updated critic, its batch and draw
-        others, _ = losses.other_actions(pp, state.policy_stats, batches[1], 1)
+        others, _ = losses.other_actions(pp, old.policy_stats, batches[1], 1)
         g = gumbel_noise(agent_keys[1][1], (16, U))
-        return losses.policy_loss(take(state.policy_params, 1), take(state.policy_stats, 1),
-                                  take(new.critic_params, 1), batches[1].obs, others, g, 1)[0]
+        return losses.policy_loss(take(old.policy_params, 1), take(old.policy_stats, 1),
+                                  take(upd.critic_params, 1), batches[1].obs, others, g, 1)[0]
 
-    sequential = jax.tree.map(lambda old, upd: old.at[0].set(upd[0]), state.policy_params, new.policy_params)
+    sequential = jax.tree.map(lambda o, u: o.at[0].set(u[0]), old.policy_params, upd.policy_params)
     np.testing.assert_allclose(metrics["policy_loss"][1], loss_1(sequential), rtol=1e-5, atol=1e-6)
     if rule == "current":
         # a parallel update (every agent against the iteration's starting policies) logs another value
-        assert abs(float(loss_1(state.policy_params)) - float(loss_1(sequential))) > 1e-4
+        assert abs(float(loss_1(old.policy_params)) - float(loss_1(sequential))) > 1e-4
     else:
-        np.testing.assert_allclose(loss_1(state.policy_params), loss_1(sequential), rtol=1e-6)
+        np.testing.assert_allclose(loss_1(old.policy_params), loss_1(sequential), rtol=1e-6)
     for j in range(n):
-        mean = np.asarray(state.policy_stats["input_norm"]["mean"][j], np.float64)
-        var = np.asarray(state.policy_stats["input_norm"]["var"][j], np.float64)
-        tmean = np.asarray(state.target_policy_stats["input_norm"]["mean"][j], np.float64)
-        tvar = np.asarray(state.target_policy_stats["input_norm"]["var"][j], np.float64)
+        mean = np.asarray(old.policy_stats["input_norm"]["mean"][j], np.float64)
+        var = np.asarray(old.policy_stats["input_norm"]["var"][j], np.float64)
+        tmean = np.asarray(old.target_policy_stats["input_norm"]["mean"][j], np.float64)
+        tvar = np.asarray(old.target_policy_stats["input_norm"]["var"][j], np.float64)
         for i in range(n):
             if rule == "current" or i == j:
                 mean, var = ema((mean, var), np.asarray(batches[i].obs[:, j], np.float64))
             tmean, tvar = ema((tmean, tvar), np.asarray(batches[i].next_obs[:, j], np.float64))
-        np.testing.assert_allclose(new.policy_stats["input_norm"]["mean"][j], mean, **VALUE_TOL)
-        np.testing.assert_allclose(new.policy_stats["input_norm"]["var"][j], var, **VALUE_TOL)
-        np.testing.assert_allclose(new.target_policy_stats["input_norm"]["mean"][j], tmean, **VALUE_TOL)
-        np.testing.assert_allclose(new.target_policy_stats["input_norm"]["var"][j], tvar, **VALUE_TOL)
+        np.testing.assert_allclose(upd.policy_stats["input_norm"]["mean"][j], mean, **VALUE_TOL)
+        np.testing.assert_allclose(upd.policy_stats["input_norm"]["var"][j], var, **VALUE_TOL)
+        np.testing.assert_allclose(upd.target_policy_stats["input_norm"]["mean"][j], tmean, **VALUE_TOL)
+        np.testing.assert_allclose(upd.target_policy_stats["input_norm"]["var"][j], tvar, **VALUE_TOL)
     # targets: one soft update after all agents
-    tau = tr.config.tau
-    np.testing.assert_allclose(new.target_critic_params["fc2"]["kernel"],
-                               (1 - tau) * state.target_critic_params["fc2"]["kernel"]
-                               + tau * new.critic_params["fc2"]["kernel"], rtol=1e-6, atol=1e-7)
+    tau = m.tau
+    np.testing.assert_allclose(upd.target_critic_params["fc2"]["kernel"],
+                               (1 - tau) * old.target_critic_params["fc2"]["kernel"]
+                               + tau * upd.critic_params["fc2"]["kernel"], rtol=1e-6, atol=1e-7)
     chex.assert_shape((metrics["critic_loss"], metrics["critic_grad_norm"], metrics["policy_loss"],
                        metrics["policy_grad_norm"], metrics["entropy"]), ((), (n,), (n,), (n,), (n,)))
 
@@ -363,8 +367,9 @@ def test_agents_update_in_order(rule):
 
 def test_defaults_and_unused_fields():
     cfg = default_config("rover_tower", method="maddpg")
-    assert (cfg.pi_lr, cfg.q_lr, cfg.tau, cfg.gamma, cfg.num_updates, cfg.policy_clip, cfg.critic_clip,
-            cfg.other_actions, cfg.critic_hidden_dim, cfg.pol_hidden_dim) == \
+    m = cfg.method
+    assert (m.pi_lr, m.q_lr, m.tau, m.gamma, cfg.num_updates, m.policy_clip, m.critic_clip,
+            m.other_actions, m.critic_hidden_dim, m.pol_hidden_dim) == \
         (0.01, 0.01, 0.01, 0.95, 12, 0.5, 0.5, "current", 0, 128)
     with pytest.raises(ValueError, match="does not use other_actions"):
         default_config("rover_tower", method="ddpg", other_actions="buffer")
@@ -377,8 +382,8 @@ def test_parameter_counts_match_maac(env):
     """Measured (policies + critics, all agents): rover_tower maddpg 503,472 / ddpg 502,336 against MAAC's
     502,992; ctc 727,536 / 727,640 against 727,248; coop_nav 225,336 / 225,597 against 225,182."""
     maac_cfg = default_config(env)
-    maac = sum(param_counts(maac_cfg, make_env(maac_cfg)))
+    maac = sum(param_counts(maac_cfg, make_env(maac_cfg)).values())
     for method in ("maddpg", "ddpg"):
         cfg = default_config(env, method=method)
-        total = sum(param_counts(resolve_sizes(cfg, make_env(cfg)), make_env(cfg)))
+        total = sum(param_counts(resolve_sizes(cfg), make_env(cfg)).values())
         assert abs(total / maac - 1) < 0.15, (method, total, maac)

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 import maac_loops as L
-from maac_jax.networks import (AgentBatchNorm, AttentionCritic, Policies, StackedDense, attention_entropy,
-                               attention_logit_penalty)
+from maac_jax.methods.maac import AttentionCritic, attention_entropy, attention_logit_penalty
+from maac_jax.networks import AgentBatchNorm, Policies, StackedDense
 
 TOL = dict(rtol=1e-5, atol=1e-5)
 U = 5

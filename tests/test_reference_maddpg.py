@@ -161,8 +161,7 @@ def _ours(method, x64):
 
     With ``x64`` (in a process of its own: it turns ``jax_enable_x64`` on) the state is cast to float64 after the fill, so the
     updates run in float64 on the same (float32-valued) buffer contents."""
-    cfg = default_config("rover_tower", method=method, pol_hidden_dim=64, critic_hidden_dim=64, n_episodes=240,
-                         buffer_size=12_000)
+    cfg = default_config("rover_tower", method=method, pol_hidden_dim=64, critic_hidden_dim=64, buffer_size=12_000)
     tr = make_train(cfg, check_memory=False)
     env = tr.env
     n = env.n_agents
@@ -189,7 +188,8 @@ def _ours(method, x64):
         its.append(dict(agents=agents, metrics=jax.device_get(metrics)))
     final = jax.device_get(state)
     want = np.float64 if x64 else np.float32
-    for leaf in jax.tree.leaves((final.policy_params, final.critic_params, final.policy_stats, its[-1]["metrics"])):
+    fl = final.learner
+    for leaf in jax.tree.leaves((fl.policy_params, fl.critic_params, fl.policy_stats, its[-1]["metrics"])):
         assert leaf.dtype == want, leaf.dtype
     return dict(cfg=cfg, dims=list(env.obs_dims), init=init, final=final, raw=raw, its=its)
 
@@ -218,6 +218,8 @@ def _correspondence(model, dims, centralised):
 
 
 def _our_weights(st):
+    """The learner's weights and statistics of the TrainState ``st``, flat: ``{"critic/fc1/kernel": array, ...}``."""
+    st = st.learner
     out = {}
     for prefix, tree in (("policy", st.policy_params), ("target_policy", st.target_policy_params),
                          ("critic", st.critic_params), ("target_critic", st.target_critic_params)):

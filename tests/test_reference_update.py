@@ -35,7 +35,7 @@ import pytest
 
 from maac_jax import default_config, make_train
 from reference_fill import filled_by_initial_policies
-from maac_jax.losses import sample_actions
+from maac_jax.methods.sac import sample_actions
 
 pytestmark = pytest.mark.reference
 
@@ -66,9 +66,9 @@ def reference():
 @pytest.fixture(scope="module")
 def ours():
     """Our trainer after filling the buffer, and N_IT update iterations with their inputs."""
-    cfg = default_config("rover_tower", n_episodes=240, buffer_size=12_000)
+    cfg = default_config("rover_tower", buffer_size=12_000)
     tr = make_train(cfg, check_memory=False)
-    env = tr.env
+    env, policy = tr.env, tr.learner.networks["policy"]
     state = filled_by_initial_policies(tr, N_FILL)
     k = N_FILL - 1
     init = jax.device_get(state)
@@ -81,10 +81,11 @@ def ours():
         k_sample, k_critic, k_policy = jax.random.split(key, 3)
         batch = tr.buffer.sample(state.buffer, k_sample, k, cfg.batch_size, True)
         raw_batch = tr.buffer.sample(state.buffer, k_sample, k, cfg.batch_size, False)
-        tp = {"params": state.target_policy_params, "batch_stats": state.target_policy_stats}
-        next_logits, _ = tr.policy.apply(tp, batch.next_obs, train=True, mutable=["batch_stats"])
-        logits, _ = tr.policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats},
-                                    batch.obs, train=True, mutable=["batch_stats"])
+        ls = state.learner
+        tp = {"params": ls.target_policy_params, "batch_stats": ls.target_policy_stats}
+        next_logits, _ = policy.apply(tp, batch.next_obs, train=True, mutable=["batch_stats"])
+        logits, _ = policy.apply({"params": ls.policy_params, "batch_stats": ls.policy_stats},
+                                 batch.obs, train=True, mutable=["batch_stats"])
         state, metrics = update(state, key)
         its.append(dict(
             batch=jax.device_get(batch), raw_reward=np.asarray(raw_batch.reward),
@@ -164,6 +165,8 @@ def _reference_weights(model, dims, like):
 
 
 def _our_weights(st):
+    """The learner's weights of the TrainState ``st``, flat: ``{"critic/sa_encoder/kernel": array, ...}``."""
+    st = st.learner
     out = {}
     for prefix, tree in (("policy", st.policy_params), ("target_policy", st.target_policy_params),
                          ("critic", st.critic_params), ("target_critic", st.target_critic_params)):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 
 import chex
-import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,16 +18,18 @@ import pytest
 
 import baseline_loops as BL
 import maac_loops as L
-from maac_jax.config import default_config, MAACConfig
-from maac_jax.losses import Batch, make_losses
+from maac_jax import default_config
+from maac_jax.buffer import Batch
+from maac_jax.config import SHARED_FIELDS
+from maac_jax.environment import make_env
 from maac_jax.methods import get_method
-from maac_jax.methods.critics import (COMA_SHARED_PARAMS, COMACritic, MADDPGCritic, maddpg_sac_critic, other_agents,
-                                      true_entries)
-from maac_jax.methods.sac import SAC_FIELDS, loss_config
+from maac_jax.methods.critics import (COMA_SHARED_PARAMS, ConcatenatingCritics, SharedCritic, maddpg_sac_critic,
+                                      other_agents, true_entries)
+from maac_jax.methods.maac import MAACConfig
+from maac_jax.methods.sac import SACConfig, SACState, loss_config, make_losses
 from maac_jax.methods.sizing import _maac_reference, matched_critic_hidden, param_counts
 from maac_jax.networks import Policies
 from maac_jax.optim import global_norm
-from maac_jax.train import make_env
 
 U = 5
 COOP = (18,) * 3
@@ -37,7 +38,7 @@ CTC = (86,) * 6 + (84,) * 2
 VALUE_TOL = dict(rtol=1e-5, atol=1e-5)
 GRAD_TOL = dict(rtol=1e-5, atol=1e-6)
 METHODS = ("maddpg_sac", "coma_sac")
-MODULES = {"maddpg_sac": MADDPGCritic, "coma_sac": COMACritic}
+MODULES = {"maddpg_sac": ConcatenatingCritics, "coma_sac": SharedCritic}
 SIZES = {"coop-h16": (COOP, 16), "rover-h12": (ROVER, 12)}
 CFG = loss_config(MAACConfig())  # MAAC's gamma, reward scale, policy regulariser
 
@@ -121,7 +122,7 @@ def assert_trees_close(actual, expected, what, **tol):
 @pytest.mark.parametrize("method", METHODS)
 def test_critic_shapes_at_default_sizes(method, env_name, n_agents):
     env = make_env(default_config(env_name))
-    hidden = matched_critic_hidden(default_config(env_name, method=method), env)
+    hidden = matched_critic_hidden(default_config(env_name, method=method))
     dims, s = tuple(env.obs_dims), sum(env.obs_dims)
     critic = MODULES[method](obs_dims=dims, n_actions=U, hidden_dim=hidden)
     obs = jax.ShapeDtypeStruct((1024, n_agents, env.max_obs_dim), jnp.float32)
@@ -304,7 +305,10 @@ def test_coma_agent_id_tells_agents_apart():
 @pytest.mark.parametrize("method", METHODS)
 def test_registry_entry(method):
     spec = get_method(method)
-    assert spec.uses == SAC_FIELDS and spec.auto_critic_hidden and spec.defaults["critic_hidden_dim"] == 0
+    # exactly the SAC learner's fields (and every shared one)
+    assert set(spec.config_class.field_names()) == set(SACConfig.field_names())
+    assert spec.uses == frozenset(SHARED_FIELDS) | set(SACConfig.field_names())
+    assert spec.auto_critic_hidden and spec.default("critic_hidden_dim") == 0
     with pytest.raises(ValueError, match="attend_heads"):
         default_config("coop_nav", method=method, attend_heads=2)
 
@@ -319,21 +323,6 @@ class FixedData:
         return self.batch
 
 
-@flax.struct.dataclass
-class LearnerState:
-    """The learner fields of the trainer's ``TrainState``, all an update iteration reads."""
-
-    policy_params: dict
-    policy_stats: dict
-    target_policy_params: dict
-    target_policy_stats: dict
-    critic_params: dict
-    target_critic_params: dict
-    policy_opt: tuple
-    critic_opt: tuple
-    extra: None = None
-
-
 def test_maddpg_sac_shares_nothing():
     config = default_config("coop_nav", method="maddpg_sac", critic_hidden_dim=12)
     assert maddpg_sac_critic(config, make_env(config)).shared == ()
@@ -343,13 +332,14 @@ def test_maddpg_sac_shares_nothing():
 def test_update_iteration_scales_shared_gradients(method):
     # COMA's network is shared by the agents: its summed gradient is divided by N before the clip
     config = default_config("rover_tower", method=method, env_kwargs={"n_pairs": 2, "n_landmarks": 3},
-                            n_rollouts=2, n_episodes=2, episode_length=5, buffer_size=40, batch_size=32,
+                            n_rollouts=2, episode_length=5, buffer_size=40, batch_size=32,
                             pol_hidden_dim=12, critic_hidden_dim=12)
     env = make_env(config)
     learner = get_method(method).build(config, env)
     s = setup(method, "rover-h12")
     assert tuple(env.obs_dims) == s.dims
-    state = LearnerState(**learner.init(*jax.random.split(jax.random.PRNGKey(0))))
+    state = learner.init(*jax.random.split(jax.random.PRNGKey(0)))
+    assert isinstance(state, SACState)
     state = state.replace(critic_params=s.critic_params(51), target_critic_params=s.critic_params(52),
                           policy_params=s.policy_params(53), target_policy_params=s.policy_params(54))
     batch, key = s.batch(55), jax.random.PRNGKey(56)
@@ -374,11 +364,14 @@ def _expected_maddpg_count(n, dims, h):
 def test_parameter_count_matches_maac(method, env_name):
     config = default_config(env_name, method=method)
     env = make_env(config)
-    maac = sum(param_counts(_maac_reference(config), env))
-    hidden = matched_critic_hidden(config, env)
-    policy, critic = param_counts(config.replace(critic_hidden_dim=hidden), env)
+    maac_counts = param_counts(_maac_reference(config), env)
+    maac = sum(maac_counts.values())
+    hidden = matched_critic_hidden(config)
+    counts = param_counts(config.replace(method=config.method.replace(critic_hidden_dim=hidden)), env)
+    assert set(counts) == {"policy", "critic"}
+    policy, critic = counts["policy"], counts["critic"]
     assert abs(policy + critic - maac) <= 0.15 * maac, (hidden, policy + critic, maac)
-    assert policy == param_counts(_maac_reference(config), env)[0]  # MAAC's policies
+    assert policy == maac_counts["policy"]  # MAAC's policies
     n, dims = env.n_agents, env.obs_dims
     if method == "maddpg_sac":
         assert critic == _expected_maddpg_count(n, dims, hidden)

@@ -3,6 +3,7 @@ the memory check says what to lower; the scaling benchmark reports sizes it cann
 from __future__ import annotations
 
 import csv
+import functools
 import json
 
 import jax
@@ -12,7 +13,7 @@ import pytest
 
 import envs_jax
 from envs_jax import ctc
-from maac_jax import MAACConfig, default_config, make_train
+from maac_jax import MAACConfig, TrainConfig, default_config, get_method, make_train
 from maac_jax.buffer import ReplayBuffer, available_memory_bytes, check_buffer_fits
 from maac_jax.runner import Run, RunOptions, metric_rows
 
@@ -80,21 +81,23 @@ def test_post_step_scan_equals_the_unrolled_loop(monkeypatch):
 
 
 # -- short runs and checkpoints ----------------------------------------------------------------
-def tiny(env: str, sizes: dict, **kw) -> MAACConfig:
-    return MAACConfig(**{**dict(
-        env=env, env_kwargs=sizes, n_rollouts=2, episode_length=4, n_episodes=2 * 2, buffer_size=2 * 16,
+def tiny(env: str, sizes: dict, **kw) -> TrainConfig:
+    return get_method("maac").make_config(**{**dict(
+        env=env, env_kwargs=sizes, n_rollouts=2, episode_length=4, buffer_size=2 * 16,
         batch_size=8, steps_per_update=4, num_updates=1, pol_hidden_dim=8, critic_hidden_dim=8, attend_heads=2),
         **kw})
 
 
-def train_and_resume(config: MAACConfig, tmp_path):
-    run = Run.create(config, RunOptions(n_seeds=1, chunk_batches=1, checkpoint_every=1, progress=False, plot=False),
-                     tmp_path / "run")
+def train_and_resume(config: TrainConfig, tmp_path, n_episodes: int = 2 * 2):
+    options = RunOptions(n_episodes=n_episodes, n_seeds=1, chunk_batches=1, checkpoint_every=1, progress=False,
+                         plot=False)
+    n_batches = options.n_batches(config)
+    run = Run.create(config, options, tmp_path / "run")
     run.train()
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
-    assert len(rows) == 1 + config.n_batches
+    assert len(rows) == 1 + n_batches
     resumed = Run.resume(tmp_path / "run")
-    assert resumed.batches_done == config.n_batches
+    assert resumed.batches_done == n_batches
     for x, y in zip(jax.tree.leaves(run.state), jax.tree.leaves(resumed.state)):
         assert x.dtype == y.dtype
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -106,13 +109,14 @@ def test_many_agents_train_checkpoint_and_bfloat16_stays_close(tmp_path):
     observations; the same run with float32 ones has the same schedule and returns before the first
     update, and losses within 5 % (atol 1e-3) after it (the rollouts act on float32 observations
     either way; only the sampled batches are rounded)."""
-    config = tiny("rover_tower", {"n_pairs": 8}, n_episodes=2 * 3, batch_size=10, buffer_dtype="bfloat16")
-    run = train_and_resume(config, tmp_path)
+    config, n_episodes = tiny("rover_tower", {"n_pairs": 8}, batch_size=10, buffer_dtype="bfloat16"), 2 * 3
+    run = train_and_resume(config, tmp_path, n_episodes=n_episodes)
     assert run.state.buffer.obs.dtype == jnp.bfloat16
     with open(tmp_path / "run" / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     trainer = make_train(config.replace(buffer_dtype="float32"))
-    _, m32 = jax.jit(trainer.train)(jax.random.PRNGKey(config.seed))
+    n_batches = n_episodes // config.n_rollouts
+    _, m32 = jax.jit(functools.partial(trainer.train, n_batches=n_batches))(jax.random.PRNGKey(config.seed))
     rows32 = metric_rows(jax.tree.map(lambda x: np.asarray(x)[None], m32), 0, config, [config.seed], 0.0,
                          trainer.metric_names)
     updates = [int(r["updates_in_batch"]) for r in rows]
@@ -174,7 +178,7 @@ def test_two_byte_observations_halve_the_buffer_within_their_precision(dtype, ep
 
 def test_bad_buffer_dtype_names_the_field():
     with pytest.raises(ValueError, match="buffer_dtype"):
-        MAACConfig(buffer_dtype="float64")
+        TrainConfig(method=MAACConfig(), buffer_dtype="float64")
     with pytest.raises(ValueError, match="obs_dtype"):
         ReplayBuffer(4, 2, 2, 3, 2, obs_dtype="int8")
 
