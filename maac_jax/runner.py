@@ -661,7 +661,7 @@ def read_run_config(run_dir) -> tuple[TrainConfig, RunOptions]:
     if not (isinstance(saved, dict) and isinstance(saved.get("config"), dict)
             and isinstance(saved.get("options"), dict)):
         raise CheckpointError(f"{path} is not a run configuration (expected an object with 'config' and 'options')")
-    if not isinstance(saved["config"].get("method"), dict):
+    if isinstance(saved["config"].get("method"), str):
         raise CheckpointError(
             f"{path} was written before each method had its own config (one flat config with "
             f"method {saved['config'].get('method')!r}); this version cannot resume it: continue it with "

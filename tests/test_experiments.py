@@ -79,7 +79,7 @@ def bad_run_folders(tmp_path):
     (tmp_path / "notjson").mkdir()
     (tmp_path / "notjson" / "config.json").write_text("{config: 1}")
     (tmp_path / "badcfg").mkdir()
-    (tmp_path / "badcfg" / "config.json").write_text(json.dumps({"config": {"tau": 7.0}, "options": {}}))
+    (tmp_path / "badcfg" / "config.json").write_text(json.dumps({"config": {"method": {"name": "maac", "tau": 7.0}}, "options": {}}))
     (tmp_path / "afile").write_text("x")
     return [
         (tmp_path / "nonexistent", [str(tmp_path / "nonexistent"), "does not exist"]),
@@ -130,7 +130,7 @@ def test_resume_honours_length_cadence_and_chunk_in_any_spelling(trained, tmp_pa
     assert not (run_dir / "checkpoints" / "7" / "buffer").exists()
     assert not (run_dir / "learning_curve.png").exists()
     saved = json.loads((run_dir / "config.json").read_text())
-    assert saved["config"]["n_episodes"] == 14
+    assert saved["options"]["n_episodes"] == 14
     assert (saved["options"]["checkpoint_every"], saved["options"]["chunk_batches"]) == (4, 1)
     assert (saved["options"]["plot"], saved["options"]["save_buffer"]) == (False, False)
 
@@ -168,19 +168,30 @@ def test_configuration_errors_come_before_the_run_folder(tmp_path, capsys):
     assert not (tmp_path / "ctc").exists()
 
 
-def test_every_option_has_help_from_the_config_docstring(capsys):
-    import dataclasses
+def test_every_option_has_help_from_the_config_docstrings(capsys):
+    from maac_jax.cli import all_fields, method_docs
+    from maac_jax.config import SHARED_FIELDS, TrainConfig, field_docs
+    from maac_jax.methods import METHODS
 
-    from maac_jax.config import MAACConfig, field_docs
-
-    docs = field_docs()
-    for f in dataclasses.fields(MAACConfig):
-        assert docs.get(f.name), f"MAACConfig.{f.name} is not documented under Attributes:"
-    assert docs["tau"].startswith("soft target update rate")
+    shared = field_docs(TrainConfig)
+    for name in SHARED_FIELDS:
+        assert shared.get(name), f"TrainConfig.{name} is not documented under Attributes:"
+    for method, spec in METHODS.items():
+        docs = method_docs(spec.config_class)
+        for name in spec.config_class.field_names():
+            assert docs.get(name), f"{spec.config_class.__name__}.{name} ({method}) is not documented"
+    assert all(doc for _, doc in all_fields().values())
+    assert method_docs(METHODS["maac"].config_class)["tau"].startswith("soft target update rate")
     with pytest.raises(SystemExit):
         train_main("ctc", ctc.__doc__, ["--help"])
     out = capsys.readouterr().out
     assert "soft target update rate" in out and "(default: 0.001)" in out
+    assert "configuration of method maac" in out and "--attend-heads" in out and "--td-lambda" not in out
+    with pytest.raises(SystemExit):
+        train_main("ctc", ctc.__doc__, ["--method", "coma", "--help"])
+    out = capsys.readouterr().out
+    assert "configuration of method coma" in out and "--td-lambda" in out
+    assert "--attend-heads" not in out and "--batch-size" not in out  # MAAC's option; a shared one COMA ignores
 
 
 def test_sigterm_and_ctrl_c_only_request_a_stop():

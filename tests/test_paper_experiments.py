@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from experiments import _analysis as an
-from experiments import attention, compare, scalability
+from experiments import attention, compare, comparison as comparisons, scalability
 from maac_jax.runner import Run, RunOptions
 
 # The sizes of tests/test_methods.py's TINY (and its runs' 2 seeds and chunks of 2 batches): in the default
@@ -85,8 +85,10 @@ def test_compare_writes_curves_figure_and_table(comparison, capsys):
 def test_tiny_configs_are_those_of_test_methods(comparison):
     from test_methods import tiny_config  # pytest puts tests/ on sys.path
 
-    for e in json.loads((comparison / "comparison.json").read_text())["entries"]:
-        assert compare.MAACConfig.from_dict(e["config"]) == tiny_config(e["method"])
+    spec = json.loads((comparison / "comparison.json").read_text())
+    assert spec["n_episodes"] == 12
+    for e in spec["entries"]:
+        assert comparisons.entry_config(spec, e) == tiny_config(e["method"])
 
 
 def test_plot_only_redraws_from_the_csv(comparison, capsys):
@@ -192,29 +194,30 @@ def test_not_a_comparison_folder(tmp_path, capsys):
 
 
 def test_variants_labels_and_configs(capsys):
-    entries = compare.entries_from(["all"], ["maac:tau=0.005", "maac:batch-size=512,tau=0.005"])
+    entries = comparisons.entries_from(["all"], ["maac:tau=0.005", "maac:batch-size=512,tau=0.005"])
     labels = [e.label for e in entries]
     assert labels[:2] == ["maac", "maac_uniform"] and labels[-2:] == ["maac(tau=0.005)",
                                                                       "maac(batch_size=512,tau=0.005)"]
     assert entries[-2].slug == "maac_tau=0.005"
-    assert [e.label for e in compare.entries_from(["maac", "maac"], [])] == ["maac"]  # listed once
-    configs = compare.entry_configs("rover_tower", entries, {"tau": 0.01, "n_episodes": 24},
-                                    {"n_pairs": 2, "n_landmarks": 3})
+    assert [e.label for e in comparisons.entries_from(["maac", "maac"], [])] == ["maac"]  # listed once
+    configs = comparisons.entry_configs("rover_tower", entries, {"tau": 0.01, "td_lambda": 0.5},
+                                        {"n_pairs": 2, "n_landmarks": 3})
     by = dict(zip(labels, configs))
-    assert by["maac"].tau == 0.01 and by["maac(tau=0.005)"].tau == 0.005
+    assert by["maac"].method.tau == 0.01 and by["maac(tau=0.005)"].method.tau == 0.005
     assert by["maac(batch_size=512,tau=0.005)"].batch_size == 512
-    assert by["maac_uniform"].uniform_attention and all(c.n_episodes == 24 for c in configs)
+    assert by["maac_uniform"].method.name == "maac_uniform" and by["coma"].method.td_lambda == 0.5
     assert all(c.env_params == {"n_pairs": 2, "n_landmarks": 3} for c in configs)
 
 
 def test_run_time_estimate_scales_with_seeds_and_episodes():
     from maac_jax import default_config
 
-    c = default_config("rover_tower", n_episodes=2880)
-    one = compare.estimate_seconds(c, 1)
-    assert one == pytest.approx(240 * compare.REFERENCE_SECONDS_PER_BATCH)  # the stated constant
-    assert compare.estimate_seconds(c, 3) == pytest.approx(3 * one)
-    assert compare.estimate_seconds(c.replace(batch_size=2048), 1) > 1.9 * one
+    c = default_config("rover_tower")
+    one = comparisons.estimate_seconds(c, 1, 240)  # 2,880 episodes
+    assert one == pytest.approx(240 * comparisons.REFERENCE_SECONDS_PER_BATCH)  # the stated constant
+    assert comparisons.estimate_seconds(c, 3, 240) == pytest.approx(3 * one)
+    assert comparisons.estimate_seconds(c, 1, 480) == pytest.approx(2 * one)
+    assert comparisons.estimate_seconds(c.replace(batch_size=2048), 1, 240) > 1.9 * one
 
 
 # -- statistics against hand-worked examples -------------------------------------------------------
@@ -274,9 +277,9 @@ def test_range_normalisation_hand_worked():
 def _fake_training(reward_of):
     """A ``train_comparison`` writing hand-made metrics: reward ``reward_of(n_agents, label, seed)``."""
     def train_comparison(directory, progress=True, tensorboard=None, log=print):
-        spec = compare.load_comparison(directory)
+        spec = comparisons.load_comparison(directory)
         for e in spec["entries"]:
-            config = compare.MAACConfig.from_dict(e["config"])
+            config = comparisons.entry_config(spec, e)
             n_agents = scalability.n_agents_of(spec["env"], config.env_params)
             run = directory / e["run"]
             run.mkdir(parents=True, exist_ok=True)
@@ -284,13 +287,13 @@ def _fake_training(reward_of):
                 w = csv.writer(f)
                 w.writerow(["seed", "batch", "episodes", "mean_episode_return"])
                 for s in range(spec["n_seeds"]):
-                    for b in range(config.n_batches):
+                    for b in range(comparisons.entry_batches(spec, e)):
                         w.writerow([s, b, (b + 1) * config.n_rollouts, reward_of(n_agents, e["label"], s)])
     return train_comparison
 
 
 def test_scalability_ctc_table(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(compare, "train_comparison", _fake_training(
+    monkeypatch.setattr(comparisons, "train_comparison", _fake_training(
         lambda n, label, s: (5.0 if label == "maac" else 1.0) + s))
     argv = ["ctc", "--agents", "4", "8", *METHODS, "--seeds", "2", "--n-rollouts", "2", "--n-episodes", "20",
             "--episode-length", "5", "--random-episodes", "20", "--no-progress", "--out", str(tmp_path)]
@@ -331,7 +334,7 @@ def test_scalability_table_when_no_method_beats_the_random_policy():
 
 
 def test_scalability_rover_tower_plot(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(compare, "train_comparison", _fake_training(lambda n, label, s: n + (label == "maac") + s))
+    monkeypatch.setattr(comparisons, "train_comparison", _fake_training(lambda n, label, s: n + (label == "maac") + s))
     argv = ["rover_tower", "--pairs", "2", "3", *METHODS, "--seeds", "2", "--n-rollouts", "2", "--n-episodes", "20",
             "--episode-length", "5", "--no-progress", "--out", str(tmp_path)]
     assert scalability.main(argv) == 0
@@ -477,3 +480,37 @@ def test_tensorboard_without_tensorboardx_is_a_one_line_error(monkeypatch, tmp_p
     err = capsys.readouterr().err
     assert e.value.code == 2 and "pip install 'maac-jax[tensorboard]'" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "rover_tower").exists() or not list((tmp_path / "rover_tower").rglob("metrics.csv"))
+
+
+# -- folders written by the version before the per-method configs -------------------------------------
+RESULTS = __import__("pathlib").Path(__file__).resolve().parents[1] / "results"
+
+
+@pytest.mark.parametrize("folder, command", [("rover_tower_compare", "compare"), ("coop_nav_compare", "compare"),
+                                             ("rover_tower_scalability", "scalability"),
+                                             ("ctc_scalability", "scalability")])
+def test_committed_results_still_redraw_with_plot_only(folder, command, tmp_path):
+    import shutil
+
+    copy = tmp_path / folder
+    shutil.copytree(RESULTS / folder, copy)
+    for png in copy.rglob("*.png"):
+        png.unlink()
+    tables = {p.relative_to(copy): p.read_text() for p in copy.rglob("final.md")}
+    argv = ["--plot-only", str(copy)] + (["--final-episodes", "480"] if folder == "rover_tower_compare" else [])
+    assert (compare if command == "compare" else scalability).main(argv) == 0
+    assert list(copy.rglob("*.png"))
+    assert {p.relative_to(copy): p.read_text() for p in copy.rglob("final.md")} == tables  # same numbers
+    if folder == "rover_tower_compare":
+        assert (copy / "final-last480.md").read_text() == (RESULTS / folder / "final-last480.md").read_text()
+
+
+def test_an_old_comparison_is_refused_on_resume_with_one_line(tmp_path, capsys):
+    import shutil
+
+    shutil.copytree(RESULTS / "coop_nav_compare", tmp_path / "old")
+    with pytest.raises(SystemExit) as e:
+        compare.main(["--resume", str(tmp_path / "old"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert "written before each method had its own config" in err and "--plot-only" in err
