@@ -14,7 +14,7 @@ from experiments.common import DIVERGED_EXIT
 from experiments.common import main as train_main
 from maac_jax.checkpoint import Checkpointer
 from maac_jax.runner import Run, RunOptions
-from test_methods import tiny_config
+from test_methods import N_BATCHES, N_EPISODES, tiny_config
 
 
 def finite_tree(tree) -> bool:
@@ -49,7 +49,7 @@ def test_a_huge_learning_rate_stops_every_seed_at_its_last_finite_state(tmp_path
         state, _ = ckpt.restore(jax.eval_shape(jax.vmap(run.trainer.init), jnp.stack([jax.random.PRNGKey(0)] * 2)),
                                 step=step)
         for field in ("policy_params", "critic_params", "policy_opt", "critic_opt"):
-            assert finite_tree(getattr(state, field)), (step, field)
+            assert finite_tree(getattr(state.learner, field)), (step, field)
     for r in rows_of(run_dir / "metrics.csv"):
         if int(r["updates_in_batch"]) > 0:
             assert np.isfinite(float(r["critic_loss"]))
@@ -60,7 +60,7 @@ def test_a_huge_learning_rate_stops_every_seed_at_its_last_finite_state(tmp_path
 
 def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_path):
     config = tiny_config("maac")
-    opts = dict(chunk_batches=1, checkpoint_every=1, progress=False, plot=False)
+    opts = dict(n_episodes=N_EPISODES, chunk_batches=1, checkpoint_every=1, progress=False, plot=False)
     run = Run.create(config, RunOptions(n_seeds=2, **opts), tmp_path / "both")
     original = run._chunk_fn
     calls = {"n": 0}
@@ -71,9 +71,10 @@ def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_
         def poisoned(state, first, start):
             calls["n"] += 1
             if calls["n"] == 3:  # seed 0's weights turn NaN inside the third chunk
-                leaf = state.critic_params["head_fc2"]["bias"]
-                state = state.replace(critic_params={**state.critic_params, "head_fc2": {
-                    **state.critic_params["head_fc2"], "bias": leaf.at[0].set(jnp.nan)}})
+                critic = state.learner.critic_params
+                leaf = critic["head_fc2"]["bias"]
+                state = state.replace(learner=state.learner.replace(critic_params={**critic, "head_fc2": {
+                    **critic["head_fc2"], "bias": leaf.at[0].set(jnp.nan)}}))
             return fn(state, first, start)
 
         return poisoned
@@ -81,7 +82,7 @@ def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_
     run._chunk_fn = chunk_fn
     run.train()
     assert list(run.diverged) == [0] and run.diverged[0]["batch"] == 2 and run.diverged[0]["last_finite_batches"] == 2
-    assert finite_tree(run.state.critic_params) and finite_tree(run.state.policy_params)
+    assert finite_tree(run.state.learner.critic_params) and finite_tree(run.state.learner.policy_params)
     rows = rows_of(tmp_path / "both" / "metrics.csv")
     assert sorted(int(r["batch"]) for r in rows if r["seed"] == "0") == [0, 1]
     # The sibling: the same numbers as a run of seed 1 alone.
@@ -89,15 +90,15 @@ def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_
     alone.train()
     sibling = [r for r in rows if r["seed"] == "1"]
     solo = rows_of(tmp_path / "alone" / "metrics.csv")
-    assert [int(r["batch"]) for r in sibling] == [int(r["batch"]) for r in solo] == list(range(config.n_batches))
+    assert [int(r["batch"]) for r in sibling] == [int(r["batch"]) for r in solo] == list(range(N_BATCHES))
     for a, b in zip(sibling, solo):
         np.testing.assert_allclose(float(a["mean_episode_return"]), float(b["mean_episode_return"]), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], run.state)), jax.tree.leaves(alone.state)):
         np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64)[0], rtol=1e-5, atol=1e-5)
     # Resuming from the checkpoint keeps seed 0 stopped.
-    resumed = Run.resume(tmp_path / "both", dict(n_episodes=config.n_episodes + config.n_rollouts))
+    resumed = Run.resume(tmp_path / "both", dict(n_episodes=N_EPISODES + config.n_rollouts))
     assert list(resumed.diverged) == [0]
     resumed.train()
     rows = rows_of(tmp_path / "both" / "metrics.csv")
     assert sorted(int(r["batch"]) for r in rows if r["seed"] == "0") == [0, 1]
-    assert max(int(r["batch"]) for r in rows if r["seed"] == "1") == config.n_batches
+    assert max(int(r["batch"]) for r in rows if r["seed"] == "1") == N_BATCHES

@@ -22,18 +22,18 @@ import json, sys
 import jax, numpy as np
 sys.path.insert(0, sys.argv[2])
 from test_checkpoint import interrupt_after
-from test_methods import tiny_config
+from test_methods import N_EPISODES, tiny_config
 from maac_jax.runner import Run, RunOptions
 
 out = {"devices": len(jax.devices())}
 config = tiny_config("maac")
-opts = dict(n_seeds=4, chunk_batches=2, checkpoint_every=2, progress=False, plot=False)
+opts = dict(n_episodes=N_EPISODES, n_seeds=4, chunk_batches=2, checkpoint_every=2, progress=False, plot=False)
 runs = {}
 for d in (1, 4):
     run = Run.create(config, RunOptions(devices=d, **opts), f"{sys.argv[1]}/d{d}")
     run.train()
     runs[d] = run
-leaf = jax.tree.leaves(runs[4].state.critic_params)[0]
+leaf = jax.tree.leaves(runs[4].state.learner.critic_params)[0]
 out["sharding"] = [str(leaf.sharding.spec), len(leaf.sharding.device_set)]
 out["max_diff"] = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
                       for a, b in zip(jax.tree.leaves(runs[1].state), jax.tree.leaves(runs[4].state)))
