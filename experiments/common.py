@@ -18,7 +18,8 @@ from maac_jax.checkpoint import CheckpointError
 from maac_jax.cli import add_arguments, flat_fields, from_args
 from experiments import _early_signals
 from maac_jax.methods import METHODS, default_config, get_method
-from maac_jax.runner import Run, RunInterrupted, RunOptions, new_run_dir, read_run_config, request_stop, stop_on_signals
+from maac_jax.runner import Run, RunOptions, new_run_dir, read_run_config
+from maac_jax.stopping import RunInterrupted, request_stop, stop_on_signals
 
 
 def build_parser(env: str, description: str) -> argparse.ArgumentParser:
@@ -61,6 +62,10 @@ def add_checkpoint_arguments(p: argparse.ArgumentParser) -> None:
                    help="checkpoint every N episode batches (0: only at the end)")
     p.add_argument("--save-buffer", default=True, action=argparse.BooleanOptionalAction,
                    help="include the replay buffer in checkpoints (needed for bit-identical resumes)")
+    p.add_argument("--donate", default=True, action=argparse.BooleanOptionalAction,
+                   help="each chunk takes the replay buffer's memory for its output (one buffer per seed in memory, "
+                        "not two); a chunk that fails then leaves no emergency checkpoint: the run resumes from the "
+                        "last periodic one")
 
 
 def add_tensorboard_flag(p: argparse.ArgumentParser) -> None:
@@ -70,9 +75,10 @@ def add_tensorboard_flag(p: argparse.ArgumentParser) -> None:
                         "turns it on for the rest of the run")
 
 
-def main(env: str, description: str, argv=None, env_options=None) -> int:
+def main(env: str, description: str, argv=None, env_options=None, on_event=None) -> int:
     """Parses ``argv`` and trains; ``env_options(parser)`` may add env-size flags
-    and returns a function mapping parsed args to ``env_kwargs``.
+    and returns a function mapping parsed args to ``env_kwargs``; ``on_event``
+    is handed to :meth:`maac_jax.runner.Run.train`.
 
     Exit codes: 0 done, 2 bad options or an unusable run folder (one line,
     no traceback), 3 done but some seed diverged (stopped at its last finite
@@ -95,7 +101,7 @@ def main(env: str, description: str, argv=None, env_options=None) -> int:
             args = parser.parse_args(argv)
             processes = _processes(args, parser)
             started.append(_prepare(env, args, argv, defaults, to_kwargs, parser, processes))
-            run_dir = started[0].train()
+            run_dir = started[0].train(on_event)
     except KeyboardInterrupt:
         print(f"interrupted; {_interrupted_where(started[0] if started else None)}", file=sys.stderr)
         return 130
@@ -187,7 +193,7 @@ def _prepare(env, args, argv, defaults, to_kwargs, parser, processes=distributed
             options = RunOptions(n_episodes=args.n_episodes, n_seeds=count, out_dir=args.out, chunk_batches=args.chunk,
                                  checkpoint_every=args.checkpoint_every, save_buffer=args.save_buffer,
                                  progress=not args.no_progress, plot=not args.no_plot,
-                                 tensorboard=bool(args.tensorboard), devices=args.devices)
+                                 tensorboard=bool(args.tensorboard), devices=args.devices, donate=args.donate)
             if not processes.multi:
                 run = Run.create(config, options)
                 print(f"run folder: {run.run_dir}", file=sys.stderr)
@@ -230,6 +236,7 @@ RESUME_OPTIONS = {
     "no_plot": ("plot", lambda v: not v),
     "tensorboard": ("tensorboard", bool),
     "devices": ("devices", lambda v: v),
+    "donate": ("donate", lambda v: v),
 }
 
 

@@ -60,7 +60,8 @@ from experiments.comparison import (add_host_arguments, check_final_episodes, ch
 from maac_jax.cli import add_arguments, explicit_fields
 from maac_jax.config import ENVS
 from maac_jax.methods import METHODS, default_config
-from maac_jax.runner import RunOptions, stop_on_signals
+from maac_jax.runner import RunOptions
+from maac_jax.stopping import stop_on_signals
 
 
 def _pre_env(argv) -> str | None:
@@ -121,7 +122,7 @@ def main(argv=None) -> int:
             check_final_episodes(args.final_episodes, [(e.label, c.n_rollouts, n_episodes)
                                                        for e, c in zip(entries, configs)])
             options = RunOptions(n_episodes=n_episodes, n_seeds=args.seeds, chunk_batches=args.chunk, checkpoint_every=args.checkpoint_every,
-                                 save_buffer=args.save_buffer, tensorboard=bool(args.tensorboard))
+                                 save_buffer=args.save_buffer, tensorboard=bool(args.tensorboard), donate=args.donate)
             directory = create_comparison(new_comparison_dir(args.out, "compare", args.env), args.env, entries,
                                           configs, options)
         print_plan(directory)

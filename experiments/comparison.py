@@ -199,7 +199,7 @@ def create_comparison(directory, env: str, entries: list[Entry], configs: list[T
     spec = dict(kind=KIND, env=env, n_seeds=options.n_seeds, n_episodes=options.n_episodes,
                 options=dict(chunk_batches=options.chunk_batches, checkpoint_every=options.checkpoint_every,
                              save_buffer=options.save_buffer, keep_checkpoints=options.keep_checkpoints,
-                             tensorboard=options.tensorboard),
+                             tensorboard=options.tensorboard, donate=options.donate),
                 entries=[dict(label=e.label, method=e.method, overrides=dict(e.overrides), run=f"runs/{e.slug}",
                               config=c.to_dict()) for e, c in zip(entries, configs)])
     (directory / "comparison.json").write_text(json.dumps(spec, indent=2))
@@ -311,7 +311,7 @@ def train_comparison(directory, progress: bool = True, tensorboard: bool | None 
             options = RunOptions(n_episodes=spec["n_episodes"], n_seeds=spec["n_seeds"], out_dir=str(directory), chunk_batches=o["chunk_batches"],
                                  checkpoint_every=o["checkpoint_every"], save_buffer=o["save_buffer"],
                                  keep_checkpoints=o["keep_checkpoints"], progress=progress, plot=True,
-                                 tensorboard=bool(o["tensorboard"] or tensorboard))
+                                 tensorboard=bool(o["tensorboard"] or tensorboard), donate=o.get("donate", True))
             run = Run.create(config, options, run_dir)
             log(f"{head}: training {spec['n_seeds']} seed(s) x {n_batches * config.n_rollouts} episodes "
                 f"in {run_dir}")

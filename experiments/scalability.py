@@ -40,7 +40,8 @@ from experiments import comparison
 from maac_jax.cli import add_arguments, explicit_fields
 from maac_jax.environment import make_env
 from maac_jax.methods import default_config
-from maac_jax.runner import RunOptions, stop_on_signals
+from maac_jax.runner import RunOptions
+from maac_jax.stopping import stop_on_signals
 
 KIND = "maac_jax.scalability"
 ENVS = ("ctc", "rover_tower")
@@ -311,7 +312,8 @@ def main(argv=None) -> int:
                 raise ValueError("the CTC table compares maac with at least one other method: add them to --methods")
             options = RunOptions(n_episodes=RunOptions.n_episodes if args.n_episodes is None else args.n_episodes,
                                  n_seeds=args.seeds, chunk_batches=args.chunk, checkpoint_every=args.checkpoint_every,
-                                 save_buffer=args.save_buffer, tensorboard=bool(args.tensorboard))
+                                 save_buffer=args.save_buffer, tensorboard=bool(args.tensorboard),
+                                 donate=args.donate)
             directory = comparison.new_comparison_dir(args.out, "scalability", args.env)
             create(directory, args.env, [size_kwargs(args.env, s, args.n_landmarks) for s in sizes], entries,
                    explicit, options, args.random_episodes)

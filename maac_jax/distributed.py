@@ -39,11 +39,10 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
 from pathlib import Path
 
-import numpy as np
+from maac_jax.metrics import write_summary
 
 LAYOUT_FILE = "processes.json"
 SHARE_TIMEOUT_S = 600  # how long a process waits for the others to start and publish
@@ -273,14 +272,10 @@ def merge(run_dir, num_processes: int) -> list[str]:
         w.writerows(rows)
     os.replace(tmp, run_dir / "metrics.csv")
     summaries = [json.loads((f / "summary.json").read_text()) for f in folders]
-    tail = {k: v for s in summaries for k, v in s["final_mean_episode_return_last10pct"].items()}
-    summary = dict(processes=num_processes, batches=min(s["batches"] for s in summaries),
-                   episodes=min(s["episodes"] for s in summaries),
-                   final_mean_episode_return_last10pct=dict(sorted(tail.items(), key=lambda kv: int(kv[0]))),
-                   final_mean_over_seeds=float(np.mean(list(tail.values()))) if tail else math.nan,
-                   diverged=[d for s in summaries for d in s["diverged"]],
-                   process_folders=[f.name for f in folders])
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_summary(run_dir / "metrics.csv", run_dir / "summary.json", batches=min(s["batches"] for s in summaries),
+                  episodes=min(s["episodes"] for s in summaries),
+                  diverged=[d for s in summaries for d in s["diverged"]], processes=num_processes,
+                  process_folders=[f.name for f in folders])
     return []
 
 

@@ -1,34 +1,35 @@
-"""Host-side driver: runs the compiled trainer in chunks, logs, checkpoints, plots.
+"""The run lifecycle: a run folder, the compiled trainer driven chunk by chunk, checkpoints, resume.
 
-The training program itself is pure (:mod:`maac_jax.train`); this module only
-calls it chunk by chunk, so progress can be shown, per-episode-batch metrics
-appended to ``metrics.csv`` and checkpoints written.  Results do not depend
-on the chunk size.
+The training program itself is pure (:mod:`maac_jax.train`); :class:`Run`
+calls it chunk by chunk (:mod:`maac_jax.programs`), so progress can be shown,
+per-episode-batch metrics appended to ``metrics.csv``
+(:mod:`maac_jax.metrics`) and checkpoints written.  Results do not depend on
+the chunk size.
 
-Stopping.  Ctrl-C and SIGTERM only *request* a stop (:func:`stop_on_signals`):
-the handler sets a flag and returns, so no exception ever lands inside XLA,
-orbax or its threads.  The host loop reads the flag between chunks and after
-each save, checkpoints the last completed chunk (waiting for a save in
-progress to finish; further signals change nothing) and raises
-:class:`RunInterrupted`.  On any other exception the last completed chunk is
-checkpointed before the error propagates, so nothing already computed is
-lost.  Unfinished orbax folders (``*.orbax-checkpoint-tmp*``) are removed
-when a run is resumed and when training ends.
+Stopping.  Ctrl-C and SIGTERM only request a stop (:mod:`maac_jax.stopping`);
+the host loop reads the flag between chunks and after each save,
+checkpoints the last completed chunk (waiting for a save in progress to
+finish) and raises :class:`~maac_jax.stopping.RunInterrupted`.
+
+Memory and failures.  Each chunk takes the replay buffer's memory for its
+output (donation, ``RunOptions.donate``), so the host holds one buffer per
+seed, not two.  A chunk that fails has then consumed the buffer of the last
+completed chunk: there is no emergency checkpoint, and a resume starts from
+the last periodic checkpoint, recomputing at most ``checkpoint_every``
+episode batches (the message says how many).  Without donation the last
+completed chunk is checkpointed before the error propagates.  Unfinished
+orbax folders (``*.orbax-checkpoint-tmp*``) are removed when a run is
+resumed and when training ends.
 """
 from __future__ import annotations
 
-import contextlib
-import csv
 import dataclasses
-import functools
 import json
-import math
 import os
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -39,7 +40,10 @@ from maac_jax.checkpoint import Checkpointer, CheckpointError
 from maac_jax.config import TrainConfig
 from maac_jax.methods import config_from_dict
 from maac_jax.methods.sizing import resolve_sizes
-from maac_jax.train import make_train, seed_keys
+from maac_jax.metrics import Progress, metric_columns, metric_rows, truncate_metrics, write_rows, write_summary
+from maac_jax.programs import compiled, fresh_buffers
+from maac_jax.stopping import RunInterrupted, stop_on_signals, stop_requested
+from maac_jax.train import seed_keys
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +67,9 @@ class RunOptions:
       devices: local devices the seeds are sharded over (0: all of them);
         the seed count must be a multiple of it.  Each device trains its
         seeds with no communication (``shard_map`` over a ``seeds`` mesh axis).
+      donate: each chunk takes the replay buffer's memory for its output
+        (one buffer per seed in memory instead of two); a failed chunk then
+        leaves no emergency checkpoint (see the module docstring).
     """
 
     n_episodes: int = 50_000
@@ -76,6 +83,7 @@ class RunOptions:
     plot: bool = True
     tensorboard: bool = False
     devices: int = 0
+    donate: bool = True
 
     def __post_init__(self):
         if self.tensorboard:
@@ -110,168 +118,14 @@ class RunOptions:
         return n
 
 
-# -- stopping on signals -------------------------------------------------------------------------
-class RunInterrupted(KeyboardInterrupt):
-    """Training stopped on request (a signal), after checkpointing the last completed chunk."""
-
-
-class _StopFlag:
-    requested = False
-    depth = 0  # nesting of stop_on_signals
-
-
-_STOP = _StopFlag()
-
-
-def stop_requested() -> bool:
-    """True once Ctrl-C or SIGTERM arrived inside :func:`stop_on_signals`."""
-    return _STOP.requested
-
-
-def request_stop(signum=None, frame=None) -> None:
-    """The signal handler: records the request and returns (never raises)."""
-    del frame
-    if not _STOP.requested:
-        _STOP.requested = True
-        name = signal.Signals(signum).name if signum else "stop"
-        # os.write, not sys.stderr: the handler may run in the middle of a
-        # buffered write to stderr (the progress line), which must not re-enter.
-        os.write(2, f"\n{name} received: stopping after the current chunk (and any save in "
-                    "progress), then saving a checkpoint\n".encode())
-
-
-@contextlib.contextmanager
-def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)):
-    """Within this block Ctrl-C / SIGTERM set the stop flag instead of raising.
-
-    The outermost block clears the flag on entry; if a stop was requested and
-    nothing inside raised (the signal came after the last check), it raises
-    :class:`RunInterrupted` on exit.  Outside the main thread it does nothing.
-    Previous handlers are restored on exit.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    if _STOP.depth == 0:
-        _STOP.requested = False
-    # A signal the process was started to ignore (``nohup``, ``&`` in scripts) stays ignored.
-    previous = {s: signal.signal(s, request_stop) for s in signals if signal.getsignal(s) is not signal.SIG_IGN}
-    _STOP.depth += 1
-    ok = False
-    try:
-        yield
-        ok = True
-    finally:
-        _STOP.depth -= 1
-        for s, h in previous.items():
-            signal.signal(s, h)
-    if ok and _STOP.depth == 0 and _STOP.requested:
-        raise RunInterrupted("stopped on a signal")
-
-
-_PAUSE_COUNTS: dict[str, int] = {}
-
-
-def _pause_point(name: str, wait: bool = True) -> None:
-    """Test hook that lets a test signal the process at a known moment.
-
-    With ``MAAC_TEST_PAUSE_AT=name`` (or ``name:k`` for the k-th time the loop
-    gets there, default the first), the loop writes ``MAAC_TEST_PAUSE_FILE``
-    on reaching ``name`` and, with ``wait``, blocks (up to 300 s: the test may be
-    starved on a loaded machine) until a stop
-    is requested.  Points: ``compile`` (before the call that compiles a chunk,
-    no wait: the compilation is the long part), ``chunk`` (a chunk dispatched
-    and computing), ``save`` (an orbax save started and still writing).
-    Without the variable this does nothing.
-    """
-    spec = os.environ.get("MAAC_TEST_PAUSE_AT")
-    if not spec:
-        return
-    point, _, nth = spec.partition(":")
-    if point != name:
-        return
-    _PAUSE_COUNTS[name] = _PAUSE_COUNTS.get(name, 0) + 1
-    if _PAUSE_COUNTS[name] != int(nth or 1):
-        return
-    Path(os.environ["MAAC_TEST_PAUSE_FILE"]).write_text(name)
-    deadline = time.time() + 300
-    while wait and not stop_requested() and time.time() < deadline:
-        time.sleep(0.01)
-
-
 # Overrides Run.resume accepts: the length and host options that leave the maths unchanged.
 RESUMABLE = ("n_episodes", "chunk_batches", "checkpoint_every", "save_buffer", "keep_checkpoints",
-             "progress", "plot", "tensorboard", "devices")
+             "progress", "plot", "tensorboard", "devices", "donate")
 
-
-def metric_names_of(name: str, shape: tuple) -> list[str]:
-    """CSV columns of one update metric: scalar, ``[A]`` per agent or ``[H, A]`` per head and agent."""
-    if len(shape) == 0:
-        return [name]
-    if len(shape) == 1:
-        return [f"{name}_agent{i}" for i in range(shape[0])]
-    if len(shape) == 2:
-        return [f"{name}_head{h}_agent{i}" for h in range(shape[0]) for i in range(shape[1])]
-    raise ValueError(f"metric {name} has shape {shape}: only scalars, [A] and [H, A] are logged")
-
-
-def metric_columns(n_agents: int, metric_shapes: dict, metric_names=None) -> list[str]:
-    """The columns of ``metrics.csv``: counters, returns, then the method's update metrics in order."""
-    cols = ["seed", "batch", "episodes", "env_steps", "n_updates", "updates_in_batch", "mean_episode_return"]
-    cols += [f"return_agent{i}" for i in range(n_agents)]
-    for name in (metric_names or sorted(metric_shapes)):
-        cols += metric_names_of(name, metric_shapes[name])
-    cols += ["wall_time"]
-    return cols
-
-
-def metric_rows(metrics: dict, first_batch: int, config: TrainConfig, seeds: list[int], wall: float,
-                metric_names=None) -> list[dict]:
-    """Flattens ``[S, n, ...]`` seed-batched chunk metrics into CSV rows."""
-    m = jax.tree.map(np.asarray, metrics)
-    n_seeds, n = m["episode_return"].shape[:2]
-    fixed = {"episode_return", "n_updates", "updates_in_batch", "finite"}
-    names = metric_names or sorted(k for k in m if k not in fixed)
-    rows = []
-    for s in range(n_seeds):
-        for j in range(n):
-            b = first_batch + j
-            ret = m["episode_return"][s, j]
-            row = dict(seed=seeds[s], batch=b, episodes=(b + 1) * config.n_rollouts,
-                       env_steps=(b + 1) * config.n_rollouts * config.episode_length,
-                       n_updates=int(m["n_updates"][s, j]), updates_in_batch=int(m["updates_in_batch"][s, j]),
-                       mean_episode_return=float(np.mean(ret)))
-            row.update({f"return_agent{i}": float(v) for i, v in enumerate(ret)})
-            for name in names:
-                value = m[name][s, j]
-                row.update(zip(metric_names_of(name, value.shape), map(float, np.ravel(value))))
-            row["wall_time"] = wall
-            rows.append(row)
-    return rows
-
-
-class Progress:
-    """A one-line progress display: episodes, episodes/s, latest mean reward."""
-
-    def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled = total, enabled and total > 0
-        self.start = time.time()
-
-    def update(self, episodes: int, mean_return: float, done_before: int) -> None:
-        if not self.enabled:
-            return
-        dt = max(time.time() - self.start, 1e-9)
-        rate = (episodes - done_before) / dt
-        frac = episodes / self.total
-        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        eta = (self.total - episodes) / rate if rate > 0 else float("inf")
-        sys.stderr.write(f"\r[{bar}] {episodes}/{self.total} episodes | {rate:.1f} ep/s | "
-                         f"mean episode reward {mean_return:+.3f} | eta {eta:.0f}s ")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
+# What the host loop reports to an ``on_event`` callback (brax's progress_fn, for tests and tools):
+# "compile" before the call that compiles a chunk size, "chunk" when a chunk has been dispatched,
+# "save" when an orbax save has started and is still writing.
+EVENTS = ("compile", "chunk", "save")
 
 
 def new_run_dir(out_dir: str, env: str, method: str = "maac") -> Path:
@@ -286,90 +140,11 @@ def new_run_dir(out_dir: str, env: str, method: str = "maac") -> Path:
     return path
 
 
-def _write_rows(path: Path, columns: list[str], rows: list[dict]) -> None:
-    new = not path.exists()
-    with open(path, "a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=columns)
-        if new:
-            w.writeheader()
-        w.writerows(rows)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _truncate_metrics(path: Path, batches_done: int) -> None:
-    """Keeps only rows of batches before ``batches_done`` (the rest is recomputed)."""
-    if not path.exists():
-        return
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
-            columns = rows[0].keys() if rows else None
-        if columns is None:
-            return
-        keep = [r for r in rows if int(r["batch"]) < batches_done]
-    except (OSError, csv.Error, KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path} is not a metrics file this program wrote "
-                              f"({type(e).__name__}: {e})") from None
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(columns))
-        w.writeheader()
-        w.writerows(keep)
-    os.replace(tmp, path)
-
-
-def _compiled(config: TrainConfig, n_seeds: int, n_devices: int = 1):
-    """Trainer and jitted entry points, shared by runs of the same maths (see :func:`_build`).
-
-    The cache key is always the three values, so ``_compiled(c, 2)`` and
-    ``_compiled(c, 2, 1)`` share one compiled program.
-    """
-    return _build(config, int(n_seeds), int(n_devices))
-
-
-@functools.lru_cache(maxsize=8)
-def _build(config: TrainConfig, n_seeds: int, n_devices: int):
-    """Trainer and jitted entry points, shared by runs of the same maths.
-
-    The chunk functions do not depend on the run length, so resuming or
-    extending a run reuses the compiled program.  With
-    ``n_devices > 1`` the seed axis is sharded over a ``seeds`` mesh of that
-    many local devices and each device runs the vmapped program on its own
-    seeds (``shard_map``: no communication between seeds, as without it).
-    Returns ``(trainer, init, chunk, place)``; ``place`` puts a seed-batched
-    state where the chunk expects it.
-    """
-    trainer = make_train(config, n_seeds=n_seeds)
-    init = jax.vmap(trainer.init)
-    run = jax.vmap(trainer.run, in_axes=(0, None, None, None))
-    if n_devices == 1:
-        device = jax.local_devices()[0]
-        chunk = jax.jit(lambda state, first, start, n: run(state, first, n, start), static_argnums=3)
-        return trainer, jax.jit(init), chunk, lambda tree: jax.device_put(tree, device)
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    mesh = Mesh(np.asarray(jax.local_devices()[:n_devices]), ("seeds",))
-    seeds, replicated = PartitionSpec("seeds"), PartitionSpec()
-    sharding = NamedSharding(mesh, seeds)
-
-    def chunk(state, first, start, n):
-        # check_vma off: the trainer's conds mix per-seed and replicated values, which the
-        # varying-axes check rejects although each device only computes its own seeds.
-        body = jax.shard_map(lambda s, f, b: run(s, f, n, b), mesh=mesh, in_specs=(seeds, replicated, replicated),
-                             out_specs=seeds, check_vma=False)
-        return body(state, jnp.asarray(first, jnp.int32), jnp.asarray(start, jnp.int32))
-
-    sharded_init = jax.shard_map(init, mesh=mesh, in_specs=seeds, out_specs=seeds, check_vma=False)
-    return (trainer, jax.jit(sharded_init), jax.jit(chunk, static_argnums=3),
-            lambda tree: jax.device_put(tree, sharding))
-
-
 def validate_run(config: TrainConfig, options: RunOptions) -> None:
     """Builds the trainer (cached) so that configuration problems raise ``ValueError`` before anything is written."""
     if options.n_episodes < config.n_rollouts:
         raise ValueError(f"n_episodes ({options.n_episodes}) must be at least n_rollouts ({config.n_rollouts})")
-    _compiled(resolve_sizes(config), options.n_seeds, options.n_devices())
+    compiled(resolve_sizes(config), options.n_seeds, options.n_devices(), options.donate)
 
 
 class Run:
@@ -379,8 +154,10 @@ class Run:
         self.run_dir = Path(run_dir)
         self.config = config = resolve_sizes(config)  # config.json records the critic size trained
         self.options = options
-        self.trainer, self._init, self._chunk, self._place = _compiled(config, options.n_seeds, options.n_devices())
-        _check_memory(self.trainer.buffer, options.n_seeds)
+        self.trainer, self._init, self._chunk, self._place = compiled(config, options.n_seeds, options.n_devices(),
+                                                                      options.donate)
+        self.on_event: Callable[[str], None] = lambda event: None
+        _check_memory(self.trainer.buffer, options.n_seeds, options.donate)
         self.seeds = [config.seed + i for i in range(options.n_seeds)]
         self.checkpointer = Checkpointer(self.run_dir / "checkpoints", max_to_keep=options.keep_checkpoints)
         self.metrics_path = self.run_dir / "metrics.csv"
@@ -441,20 +218,18 @@ class Run:
         like = jax.eval_shape(jax.vmap(run.trainer.init), seed_keys(config.seed, options.n_seeds))
         state, meta = run.checkpointer.restore(
             like, expect_meta=dict(config=config.to_dict(), n_seeds=options.n_seeds),
-            fresh_buffer=lambda: _fresh_buffers(run.trainer.buffer, options.n_seeds))
+            fresh_buffer=lambda: fresh_buffers(run.trainer.buffer, options.n_seeds))
         run.state = run._place(state)
         run.batches_done = int(meta["batches_done"])
         run.diverged = {int(s): d for s, d in meta.get("diverged", {}).items()}
         run.buffer_start = int(meta["buffer_start"]) if meta.get("has_buffer") else \
             run.batches_done * config.episode_length
-        _truncate_metrics(run.metrics_path, run.batches_done)
+        truncate_metrics(run.metrics_path, run.batches_done)
         run.write_config()
         return run
 
     # -- running -------------------------------------------------------------------
     def _chunk_fn(self, n: int):
-        # No buffer donation: after a failure or Ctrl-C the last good state must
-        # still exist so that it can be checkpointed.
         return lambda state, first, start: self._chunk(state, first, start, n)
 
     def save(self) -> None:
@@ -464,7 +239,7 @@ class Run:
                     episodes_done=self.batches_done * self.config.n_rollouts)
         self.checkpointer.save(self.batches_done, self.state, meta, save_buffer=self.options.save_buffer,
                                wait=False)
-        _pause_point("save")
+        self.on_event("save")
         self.checkpointer.wait_until_finished()
 
     def close(self) -> None:
@@ -472,12 +247,15 @@ class Run:
         self.checkpointer.close()
         self.checkpointer.remove_unfinished()
 
-    def train(self) -> Path:
+    def train(self, on_event: Callable[[str], None] | None = None) -> Path:
         """Runs (or continues) training to ``options.n_batches(config)``; returns the run folder.
 
+        ``on_event(name)`` is called at the moments named in :data:`EVENTS`.
         Raises :class:`RunInterrupted` after checkpointing if a stop was
         requested (Ctrl-C / SIGTERM, see :func:`stop_on_signals`).
         """
+        if on_event is not None:
+            self.on_event = on_event
         with stop_on_signals():
             try:
                 return self._train()
@@ -501,22 +279,22 @@ class Run:
                     to_ckpt = opt.checkpoint_every - self.batches_done % opt.checkpoint_every
                     n = min(n, to_ckpt)
                 if n not in compiled_sizes:
-                    _pause_point("compile", wait=False)
+                    self.on_event("compile")
                     compiled_sizes.add(n)
                 state, metrics = self._chunk_fn(n)(self.state, self.batches_done, self.buffer_start)
-                _pause_point("chunk")
+                self.on_event("chunk")
                 metrics = jax.device_get(metrics)
                 rows = metric_rows(metrics, self.batches_done, cfg, self.seeds, time.time() - t0,
                                    self.trainer.metric_names)
                 state, rows = self._stop_diverged(state, rows, np.asarray(metrics["finite"]))
-                _write_rows(self.metrics_path, self.columns, rows)
+                write_rows(self.metrics_path, self.columns, rows)
                 if opt.tensorboard:
                     self._tensorboard(start_batches).write(rows, opt.n_seeds)
                 # Only now (state and counter together): a failure above leaves the
                 # previous, consistent pair for the emergency checkpoint.
                 self.state, self.batches_done = state, self.batches_done + n
-                latest = float(np.mean(metrics["episode_return"][:, -1]))
-                progress.update(self.batches_done * cfg.n_rollouts, latest, start_batches * cfg.n_rollouts)
+                returns = np.mean(np.asarray(metrics["episode_return"]), axis=(0, 2))  # [n]: over seeds, agents
+                progress.update(self.batches_done * cfg.n_rollouts, returns, start_batches * cfg.n_rollouts)
                 if opt.checkpoint_every and self.batches_done % opt.checkpoint_every == 0:
                     self.save()
                     last_saved = self.batches_done
@@ -532,9 +310,19 @@ class Run:
         except BaseException:
             progress.close()
             self._close_tensorboard()
-            if self.state is not None and last_saved != self.batches_done and _alive(self.state):
-                sys.stderr.write(f"run stopped: saving a checkpoint at batch {self.batches_done}\n")
-                self.save()
+            if self.state is not None and last_saved != self.batches_done:
+                if _alive(self.state):
+                    sys.stderr.write(f"run stopped: saving a checkpoint at batch {self.batches_done}\n")
+                    self.save()
+                else:
+                    latest = self.checkpointer.latest_step()
+                    where = ("no checkpoint was written yet: the run starts again" if latest is None else
+                             f"a resume starts from the last checkpoint, batch {latest}, and recomputes "
+                             f"{self.batches_done - latest} episode batch(es)")
+                    sys.stderr.write(
+                        f"run stopped: no checkpoint of batch {self.batches_done} (the chunk after it took its "
+                        f"replay buffer: donated, RunOptions.donate); {where} (at most checkpoint_every = "
+                        f"{opt.checkpoint_every or 'the whole run'})\n")
             raise
         progress.close()
         self._close_tensorboard()
@@ -582,9 +370,12 @@ class Run:
         if not self.diverged:
             return state, rows
         frozen = np.array([s in self.diverged for s in range(finite.shape[0])])
-        state = jax.tree.map(
+        # The buffer was donated to the chunk (RunOptions.donate): a stopped seed's buffer keeps the
+        # chunk's transitions (it never trains again); everything else goes back to before the chunk.
+        kept = jax.tree.map(
             lambda new, old: jnp.where(frozen.reshape((-1,) + (1,) * (jnp.ndim(new) - 1)), old, new),
-            state, self.state)
+            state.replace(buffer=None), self.state.replace(buffer=None))
+        state = kept.replace(buffer=state.buffer)
         frozen_seeds = {self.seeds[s] for s in self.diverged}
         return state, [r for r in rows if r["seed"] not in frozen_seeds]
 
@@ -595,46 +386,23 @@ class Run:
         return [dict(d, checkpoint=where) for _, d in sorted(self.diverged.items())]
 
     def write_summary(self) -> None:
-        with open(self.metrics_path, newline="") as f:
-            rows = list(csv.DictReader(f))
-        by_seed = {}
-        for r in rows:
-            by_seed.setdefault(int(r["seed"]), []).append(float(r["mean_episode_return"]))
-        tail = {s: float(np.mean(v[-max(1, len(v) // 10):])) for s, v in by_seed.items()}
-        summary = dict(batches=self.batches_done, episodes=self.batches_done * self.config.n_rollouts,
-                       final_mean_episode_return_last10pct=tail,
-                       final_mean_over_seeds=float(np.mean(list(tail.values()))) if tail else math.nan,
-                       diverged=self.diverged_report())
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        write_summary(self.metrics_path, self.run_dir / "summary.json", self.batches_done,
+                      self.batches_done * self.config.n_rollouts, self.diverged_report())
 
 
-def _fresh_buffers(buffer, n_seeds: int):
-    """Empty ``[n_seeds]``-batched replay buffers, created directly on the device."""
-    return _committed(jax.jit(jax.vmap(lambda _: buffer.init()))(jnp.arange(n_seeds)))
-
-
-def _check_memory(buffer, n_seeds: int) -> None:
-    """Raises ``ValueError`` unless two replay buffers per seed fit in memory.
+def _check_memory(buffer, n_seeds: int, donate: bool) -> None:
+    """Raises ``ValueError`` unless the host loop's replay buffers fit in memory.
 
     ``make_train`` checks one buffer, what ``jax.jit(trainer.train)`` needs.
-    The host loop keeps a chunk's input state until its output exists (no
-    donation, so that a failed chunk leaves a state to checkpoint), so it
-    holds two; a resume restores the saved buffer into one allocation (the
-    reader's transient host copy of one array stays within the second).
+    With donation the host loop holds one buffer per seed too; without it, it
+    keeps a chunk's input state until its output exists, so it holds two.  A
+    resume restores the saved buffer into one allocation (the reader's
+    transient host copy of one array is much smaller than a buffer).
     """
-    check_fits(2 * buffer.nbytes() * n_seeds,
-               f"replay buffer ({n_seeds} seed(s) x {buffer.capacity} transitions, twice: the host loop "
-               "holds a chunk's input and output state)")
-
-
-def _committed(tree):
-    """``tree`` committed to this process's first device (no copy).
-
-    Restored checkpoints are committed arrays and jit compiles separately for
-    committed and uncommitted inputs; committing fresh states too lets a run
-    resumed in the same process reuse the compiled chunk.
-    """
-    return jax.device_put(tree, jax.local_devices()[0])
+    if not donate:
+        check_fits(2 * buffer.nbytes() * n_seeds,
+                   f"replay buffer ({n_seeds} seed(s) x {buffer.capacity} transitions, twice: without donation "
+                   "the host loop holds a chunk's input and output state)")
 
 
 def read_run_config(run_dir) -> tuple[TrainConfig, RunOptions]:

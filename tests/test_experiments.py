@@ -135,9 +135,12 @@ def test_resume_honours_length_cadence_and_chunk_in_any_spelling(trained, tmp_pa
     assert (saved["options"]["plot"], saved["options"]["save_buffer"]) == (False, False)
 
 
-def test_errors_during_training_keep_their_traceback_after_a_checkpoint(trained, tmp_path, monkeypatch):
-    # A ValueError from inside training is a bug to show, not a configuration
-    # error to summarise; the emergency checkpoint still holds a consistent state.
+@pytest.mark.parametrize("donate", [False, True])
+def test_errors_during_training_keep_their_traceback_after_a_checkpoint(donate, trained, tmp_path, monkeypatch,
+                                                                        capsys):
+    # A ValueError from inside training is a bug to show, not a configuration error to summarise.
+    # Without donation the emergency checkpoint holds the last completed chunk; with it (the default)
+    # that chunk's buffer went into the failing one, so the last periodic checkpoint is what is left.
     from maac_jax import runner
 
     real, calls = runner.metric_rows, []
@@ -150,10 +153,18 @@ def test_errors_during_training_keep_their_traceback_after_a_checkpoint(trained,
 
     monkeypatch.setattr(runner, "metric_rows", failing)
     with pytest.raises(ValueError, match="a bug in the host loop"):
-        train_main("ctc", ctc.__doc__, TINY + ["--out", str(tmp_path), "--checkpoint-every", "0"],
+        train_main("ctc", ctc.__doc__, TINY + ["--out", str(tmp_path / "once"), "--checkpoint-every", "0",
+                                               "--donate" if donate else "--no-donate"],
                    env_options=ctc._env_options)
+    (run_dir,) = list((tmp_path / "once" / "ctc").iterdir())
+    if donate:  # nothing saved, and it says so
+        assert not (run_dir / "checkpoints").exists() or not any((run_dir / "checkpoints").iterdir())
+        assert "no checkpoint of batch 2 (the chunk after it took its replay buffer" in capsys.readouterr().err
+        calls.clear()
+        with pytest.raises(ValueError, match="a bug in the host loop"):  # with a periodic checkpoint at 2
+            train_main("ctc", ctc.__doc__, TINY + ["--out", str(tmp_path)], env_options=ctc._env_options)
+        (run_dir,) = list((tmp_path / "ctc").iterdir())
     monkeypatch.setattr(runner, "metric_rows", real)
-    (run_dir,) = list((tmp_path / "ctc").iterdir())
     steps = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
     assert steps == [2]
     assert train_main("ctc", ctc.__doc__, ["--resume", str(run_dir)], env_options=ctc._env_options) == 0
@@ -202,7 +213,7 @@ def test_sigterm_and_ctrl_c_only_request_a_stop():
     import signal
     import time
 
-    from maac_jax.runner import RunInterrupted, stop_on_signals, stop_requested
+    from maac_jax.stopping import RunInterrupted, stop_on_signals, stop_requested
 
     before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     for sig in (signal.SIGTERM, signal.SIGINT):

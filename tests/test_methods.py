@@ -131,11 +131,11 @@ def whole(setup):
 @pytest.fixture(scope="module")
 def vmapped(setup):
     """Two seeds (the host loop's keys) in one-batch chunks of the runner's program: (state, metrics [S, B])."""
-    from maac_jax.runner import _compiled
+    from maac_jax.programs import compiled
 
     trainer, _ = setup
     config = trainer.config
-    _, init, chunk, place = _compiled(config, 2)
+    _, init, chunk, place = compiled(config, 2)
     state, parts = place(init(place(seed_keys(config.seed, 2)))), []  # as Run places them
     for b in range(N_BATCHES):
         state, m = chunk(state, b, 0, 1)
@@ -179,7 +179,9 @@ def test_vmapped_chunks_equal_separate_unchunked_runs(setup, vmapped):
 def test_interrupted_and_resumed_host_loop_equals_the_uninterrupted_chunks(setup, vmapped, tmp_path):
     """The host loop stopped by Ctrl-C after three batches (periodic checkpoint at 2, emergency one at 3),
     resumed from its orbax checkpoint, ends in the uninterrupted chunks' state and metrics, bit for bit."""
-    from maac_jax.runner import Run, RunOptions, _compiled, metric_rows
+    from maac_jax.metrics import metric_rows
+    from maac_jax.programs import compiled
+    from maac_jax.runner import Run, RunOptions
     from test_checkpoint import interrupt_after  # pytest puts tests/ on sys.path
 
     trainer, _ = setup
@@ -187,7 +189,7 @@ def test_interrupted_and_resumed_host_loop_equals_the_uninterrupted_chunks(setup
     both, m_both = vmapped
     run = Run.create(config, RunOptions(n_episodes=N_EPISODES, n_seeds=2, chunk_batches=1, checkpoint_every=2,
                                         progress=False, plot=False), tmp_path / "run")
-    assert run._chunk is _compiled(config, 2)[2]  # one program, not two
+    assert run._chunk is compiled(config, 2)[2]  # one program, not two
     interrupt_after(run, 3)
     with pytest.raises(KeyboardInterrupt):
         run.train()

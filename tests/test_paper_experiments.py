@@ -21,7 +21,7 @@ from experiments import attention, compare, comparison as comparisons, scalabili
 from maac_jax.runner import Run, RunOptions
 
 # The sizes of tests/test_methods.py's TINY (and its runs' 2 seeds and chunks of 2 batches): in the default
-# suite the runner's compiled programs of those tests are reused (maac_jax.runner._compiled).
+# suite the runner's compiled programs of those tests are reused (maac_jax.programs.compiled).
 TINY = ["--n-pairs", "2", "--n-landmarks", "3", "--n-rollouts", "3", "--n-episodes", "12", "--episode-length", "5",
         "--buffer-size", "120", "--batch-size", "16", "--steps-per-update", "6", "--num-updates", "2",
         "--hidden-dim", "16", "--attend-heads", "2", "--chunk", "2", "--checkpoint-every", "2", "--seeds", "2",

@@ -15,7 +15,8 @@ import envs_jax
 from envs_jax import ctc
 from maac_jax import MAACConfig, TrainConfig, default_config, get_method, make_train
 from maac_jax.buffer import ReplayBuffer, available_memory_bytes, check_buffer_fits
-from maac_jax.runner import Run, RunOptions, metric_rows
+from maac_jax.metrics import metric_rows
+from maac_jax.runner import Run, RunOptions
 
 CTC_SIZES = (16, 32, 64)
 RT_PAIRS = (8, 16, 32)

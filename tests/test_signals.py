@@ -1,10 +1,9 @@
 """Ctrl-C / SIGTERM sent to a real training process at known moments.
 
 Each test starts ``python -m experiments.coop_nav`` (tiny sizes) in a
-subprocess with the runner's test hook ``MAAC_TEST_PAUSE_AT`` (see
-``maac_jax.runner._pause_point``): the process writes a file on reaching the
-named moment and, for ``chunk`` and ``save``, waits there until the signal
-has arrived, so the signal lands while a compiled chunk is computing or an
+subprocess through ``tests/pause_driver.py``, which hands the host loop an
+``on_event`` callback: the process writes a file on reaching the named moment
+and, for ``chunk`` and ``save``, waits there until the signal has arrived, so the signal lands while a compiled chunk is computing or an
 orbax save is writing, without timing races.  ``compile`` does not wait: the
 first chunk's compilation takes seconds (the test runs first in this file, on
 an empty compilation cache), and the checks hold wherever the signal lands.
@@ -42,15 +41,16 @@ def cache_dir(tmp_path_factory):
 
 def environ(cache_dir, **extra):
     env = dict(os.environ)
-    env.pop("MAAC_TEST_PAUSE_AT", None)
     env.update(PYTHONPATH=os.pathsep.join([str(REPO)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])),
                JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", **extra)
     return env
 
 
-def start(args, env) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "experiments.coop_nav", *args], cwd=REPO, env=env,
+def start(args, env, pause=None) -> subprocess.Popen:
+    """``python -m experiments.coop_nav ARGS``; with ``pause=(point, flag_file)`` through ``pause_driver.py``."""
+    command = ["-m", "experiments.coop_nav"] if pause is None else [str(REPO / "tests" / "pause_driver.py"), *pause]
+    return subprocess.Popen([sys.executable, *command, *args], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -100,8 +100,7 @@ def uninterrupted(cache_dir, tmp_path_factory):
 def test_signal_stops_with_a_complete_checkpoint_and_resumes_identically(
         point, sig, expect_step, cache_dir, tmp_path, request):
     out, flag = tmp_path / "runs", tmp_path / "paused"
-    proc = start(ARGS + ["--out", str(out)],
-                 environ(cache_dir, MAAC_TEST_PAUSE_AT=point, MAAC_TEST_PAUSE_FILE=str(flag)))
+    proc = start(ARGS + ["--out", str(out)], environ(cache_dir), pause=(point, str(flag)))
     deadline = time.time() + TIMEOUT
     while not flag.exists():
         assert proc.poll() is None, f"exited before reaching {point}: {finish(proc)[1]}"
