@@ -2,8 +2,8 @@
 
 Layout.  Rollouts are synchronous with a fixed episode length ``T``, so the
 buffer is a ring over *environment steps*, each holding ``R`` rollouts.  Every
-observation is stored once: the next observation of step ``k`` is the
-observation of step ``k + 1``, except at the last step of an episode (the
+observation is stored once: the next observation of step ``t`` is the
+observation of step ``t + 1``, except at the last step of an episode (the
 following observation belongs to the new episode), whose true next
 observation goes to a small ring of final observations, one per episode.
 With ``S`` steps of capacity the step ring has ``S + 1`` slots (the newest
@@ -23,7 +23,7 @@ dtype's rounding (relative ``2**-8`` for bfloat16, ``2**-11`` for float16;
 float16 also overflows above 65504, which the environments' observations,
 positions and one-hots, stay far from).  Rewards and statistics stay float32.
 
-Indexing uses the global step counter ``k`` passed in by the caller, which is
+Indexing uses the global step counter ``t`` passed in by the caller, which is
 the same for every seed, so under ``vmap`` over seeds the writes are plain
 dynamic slices rather than scatters.
 
@@ -174,30 +174,30 @@ class ReplayBuffer:
             stats=RewardStats(shift=zeros_a, s1=zeros_a, s1_c=zeros_a, s2=zeros_a, s2_c=zeros_a),
         )
 
-    def size(self, k, start=0) -> jax.Array:
-        """Transitions held after step ``k`` (0-based) was added.
+    def size(self, t, start=0) -> jax.Array:
+        """Transitions held after step ``t`` (0-based) was added.
 
         ``start`` is the first step this buffer holds (0 for a buffer filled
         from the beginning of the run; the resume step for a run resumed
         without its saved buffer).
         """
-        return jnp.minimum(k + 1 - start, self.steps) * self.n_rollouts
+        return jnp.minimum(t + 1 - start, self.steps) * self.n_rollouts
 
-    def add(self, state: BufferState, k, obs, action, reward, next_obs, start=0) -> BufferState:
-        """Adds step ``k``: ``obs``/``next_obs [R, A, D]``, ``action``/``reward [R, A]``.
+    def add(self, state: BufferState, t, obs, action, reward, next_obs, start=0) -> BufferState:
+        """Adds step ``t``: ``obs``/``next_obs [R, A, D]``, ``action``/``reward [R, A]``.
 
         ``next_obs`` must be the true next observation (not the reset one).
         """
-        k = jnp.asarray(k, jnp.int32)
-        slot = k % self.slots
-        nxt = (k + 1) % self.slots
+        t = jnp.asarray(t, jnp.int32)
+        slot = t % self.slots
+        nxt = (t + 1) % self.slots
         reward = reward.astype(jnp.float32)
-        # Statistics: the step k - S leaves the window (its data sits in slot
-        # k + 1, which step k + 1 overwrites).
+        # Statistics: the step t - S leaves the window (its data sits in slot
+        # t + 1, which step t + 1 overwrites).
         st = state.stats
-        shift = jnp.where(k == start, jnp.mean(reward, axis=0), st.shift)
+        shift = jnp.where(t == start, jnp.mean(reward, axis=0), st.shift)
         leaving = jax.lax.dynamic_index_in_dim(state.reward, nxt, axis=0, keepdims=False)
-        has_leaving = k - self.steps >= start
+        has_leaving = t - self.steps >= start
         x1 = jnp.sum(reward - shift, axis=0) - jnp.where(has_leaving, jnp.sum(leaving - shift, axis=0), 0.0)
         x2 = jnp.sum(jnp.square(reward - shift), axis=0) - jnp.where(
             has_leaving, jnp.sum(jnp.square(leaving - shift), axis=0), 0.0
@@ -209,9 +209,9 @@ class ReplayBuffer:
             return jax.lax.dynamic_update_index_in_dim(buf, x.astype(buf.dtype), i, axis=0)
 
         obs_buf = put(state.obs, obs, slot)
-        obs_buf = put(obs_buf, next_obs, nxt)  # overwritten by step k + 1's obs, equal unless an episode ended
-        last = (k % self.episode_length) == self.episode_length - 1
-        episode = (k // self.episode_length) % self.n_final
+        obs_buf = put(obs_buf, next_obs, nxt)  # overwritten by step t + 1's obs, equal unless an episode ended
+        last = (t % self.episode_length) == self.episode_length - 1
+        episode = (t // self.episode_length) % self.n_final
         final_now = jax.lax.dynamic_index_in_dim(state.final_obs, episode, axis=0, keepdims=False)
         final = put(state.final_obs, jnp.where(last, next_obs.astype(final_now.dtype), final_now), episode)
         return BufferState(
@@ -222,25 +222,25 @@ class ReplayBuffer:
             stats=RewardStats(shift=shift, s1=s1, s1_c=s1_c, s2=s2, s2_c=s2_c),
         )
 
-    def reward_mean_std(self, state: BufferState, k, start=0) -> tuple[jax.Array, jax.Array]:
-        """Per-agent mean and population std of all rewards held after step ``k``."""
-        n = self.size(k, start).astype(jnp.float32)
+    def reward_mean_std(self, state: BufferState, t, start=0) -> tuple[jax.Array, jax.Array]:
+        """Per-agent mean and population std of all rewards held after step ``t``."""
+        n = self.size(t, start).astype(jnp.float32)
         st = state.stats
         m1 = st.s1 / n
         var = jnp.maximum(st.s2 / n - jnp.square(m1), 0.0)
         return st.shift + m1, jnp.sqrt(var)
 
-    def sample(self, state: BufferState, key: jax.Array, k, batch_size: int, normalize: bool = True, start=0):
+    def sample(self, state: BufferState, key: jax.Array, t, batch_size: int, normalize: bool = True, start=0):
         """Uniform sample with replacement of ``batch_size`` transitions.
 
         Returns a :class:`~maac_jax.losses.Batch` with leading axis ``B``.
         """
-        k = jnp.asarray(k, jnp.int32)
-        n_steps = jnp.minimum(k + 1 - start, self.steps)
+        t = jnp.asarray(t, jnp.int32)
+        n_steps = jnp.minimum(t + 1 - start, self.steps)
         k_age, k_row = jax.random.split(key)
         age = jax.random.randint(k_age, (batch_size,), 0, n_steps)
         row = jax.random.randint(k_row, (batch_size,), 0, self.n_rollouts)
-        step = k - age
+        step = t - age
         slot = step % self.slots
         obs = _widened(state.obs[slot, row])
         nxt_slot = (step + 1) % self.slots
@@ -249,21 +249,21 @@ class ReplayBuffer:
         next_obs = _widened(jnp.where(last[:, None, None], state.final_obs[episode, row], state.obs[nxt_slot, row]))
         reward = state.reward[slot, row]
         if normalize:
-            mean, std = self.reward_mean_std(state, k, start)
+            mean, std = self.reward_mean_std(state, t, start)
             reward = (reward - mean) / jnp.where(std > 0, std, 1.0)
         return Batch(obs=obs, action=state.action[slot, row].astype(jnp.int32), reward=reward, next_obs=next_obs)
 
 
-    def last_steps(self, state: BufferState, k, n: int):
-        """Steps ``k - n + 1 .. k`` of all rollouts in time order: a Batch with leading axes ``[n, R]``.
+    def last_steps(self, state: BufferState, t, n: int):
+        """Steps ``t - n + 1 .. t`` of all rollouts in time order: a Batch with leading axes ``[n, R]``.
 
         Rewards are raw.  The caller must make sure the buffer holds them
         (``n`` at most the capacity in steps and the steps written).
         """
         if n > self.steps:
             raise ValueError(f"last_steps: {n} steps requested, the buffer holds {self.steps}")
-        k = jnp.asarray(k, jnp.int32)
-        step = k - n + 1 + jnp.arange(n, dtype=jnp.int32)
+        t = jnp.asarray(t, jnp.int32)
+        step = t - n + 1 + jnp.arange(n, dtype=jnp.int32)
         slot = step % self.slots
         nxt_slot = (step + 1) % self.slots
         last = (step % self.episode_length) == self.episode_length - 1

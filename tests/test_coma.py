@@ -57,10 +57,10 @@ def coma_config(**kw) -> TrainConfig:
 
 
 class FakeData:
-    """``Data`` whose last steps are a given episode batch (``k`` its last step)."""
+    """``Data`` whose last steps are a given episode batch (``step_index`` its last step)."""
 
     def __init__(self, batch, k):
-        self.batch, self.k = batch, k
+        self.batch, self.step_index = batch, k
 
     def last_steps(self, n):
         assert n == self.batch.obs.shape[0]

@@ -54,3 +54,23 @@ def test_a_run_folder_from_before_the_per_method_configs_is_refused_with_one_lin
     err = capsys.readouterr().err
     assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and "commit be1d120" in err
     assert sorted(p.name for p in run_dir.iterdir()) == before
+
+
+def test_effective_parameter_counts_leave_out_the_weights_of_padded_observations():
+    """Rover-Tower with 2 pairs: rovers see 11 entries, towers 6, padded to 11.  The padded 5 entries of the
+    2 towers feed MAAC's policy ``fc1`` and its critic's two encoders (``hidden`` units each): those
+    weights start at zero and never train; everything else does (MAAC (Uniform)'s unused key and
+    selector weights too: the attention regulariser moves them)."""
+    from maac_jax import default_config
+    from maac_jax.environment import make_env
+    from maac_jax.methods.sizing import effective_param_counts, param_counts
+
+    hidden = 16
+    for method in ("maac", "maac_uniform"):
+        config = default_config("rover_tower", method=method, env_kwargs={"n_pairs": 2, "n_landmarks": 3},
+                                pol_hidden_dim=hidden, critic_hidden_dim=hidden, attend_heads=2, batch_size=64)
+        env = make_env(config)
+        assert tuple(env.obs_dims) == (11, 11, 6, 6)
+        total, effective = param_counts(config, env), effective_param_counts(config, env)
+        assert total["policy"] - effective["policy"] == 2 * 5 * hidden
+        assert total["critic"] - effective["critic"] == 2 * 2 * 5 * hidden

@@ -25,25 +25,25 @@ from maac_jax.config import SHARED_FIELDS, MethodConfig, TrainConfig
 
 
 class Data:
-    """What an update iteration may read: the replay buffer as of step ``k``.
+    """What an update iteration may read: the replay buffer as of environment step ``step_index``.
 
     Built inside the jitted program by the trainer; methods call
     :meth:`sample` (off-policy) or :meth:`last_steps` (on-policy).
     """
 
-    def __init__(self, buffer, buffer_state, k, start, normalize_rewards: bool):
-        self.buffer, self.state, self.k, self.start = buffer, buffer_state, k, start
+    def __init__(self, buffer, buffer_state, step_index, start, normalize_rewards: bool):
+        self.buffer, self.state, self.step_index, self.start = buffer, buffer_state, step_index, start
         self.normalize_rewards = normalize_rewards
 
     def sample(self, key: jax.Array, batch_size: int):
         """A uniform :class:`~maac_jax.buffer.Batch` of ``batch_size`` transitions (rewards standardised
         by the buffer's statistics when the config says so)."""
-        return self.buffer.sample(self.state, key, self.k, batch_size, self.normalize_rewards, self.start)
+        return self.buffer.sample(self.state, key, self.step_index, batch_size, self.normalize_rewards, self.start)
 
     def last_steps(self, n: int):
         """The last ``n`` steps of all rollouts in time order: a Batch with leading axes ``[n, R]``
         (raw rewards)."""
-        return self.buffer.last_steps(self.state, self.k, n)
+        return self.buffer.last_steps(self.state, self.step_index, n)
 
 
 class Learner(NamedTuple):

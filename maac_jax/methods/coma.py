@@ -1,76 +1,12 @@
 """COMA: counterfactual multi-agent policy gradients (Foerster et al., 2018), on-policy.
 
-One centralised critic, shared by all agents, gives agent ``i`` a value
-``Q_i(s, (u, a_-i))`` for each of its own actions ``u``; the policies follow
-the advantage against the counterfactual baseline
-
-    b_i = sum_u pi_i(u | o_i) Q_i(s, (u, a_-i)),   A_i = Q_i(s, a) - b_i,
-
-which marginalises agent ``i``'s own action while the others' stay fixed.
-The critic regresses on TD(lambda) returns built from the target critic.
-Every update learns from the episode batch just collected (no replay): the
-trainer runs one round (``num_updates`` iterations, default 1) at the end
-of each batch, and ``data.last_steps(T)`` is that batch.
-
-One iteration, as ``oxwhirl/pymarl``'s ``COMALearner.train`` runs it:
-
-1. the target critic evaluates every step ``t = 0..T`` (``T`` the final
-   observation) at the taken actions; TD(lambda) returns ``G_t`` for
-   ``t < T`` (:func:`td_lambda_targets`, ``build_td_lambda_targets``);
-2. "seq" critic training: for ``t = T-1`` down to ``0`` one gradient step on
-   ``mean_{r,i} (Q_i(s_t, a_t) - G_t)^2`` (global-norm clip
-   ``grad_norm_clip``, RMSprop), keeping the ``Q_i(s_t, ., a_-i)`` that the
-   critic gave *before* its step at ``t``;
-3. one policy step on ``-mean_{t,r,i} A_i log pi_i(a_i)`` with those Q values
-   and the epsilon-floored probabilities (clip, RMSprop);
-4. if at least ``target_update_interval`` critic steps have passed since the
-   last refresh, hard-copy the critic into the target (checked once per
-   iteration, after the policy step, as pymarl checks it once per ``train``).
-
-The critic is pymarl's ``COMACritic`` (two hidden ReLU layers and a linear
-output of one value per own action, PyTorch ``nn.Linear`` initialisation),
-optimisers are ``torch.optim.RMSprop(alpha=0.99, eps=1e-5)`` (pymarl's
-``optim_alpha``/``optim_eps``; eps outside the square root as torch adds it),
-learning rates 5e-4, gamma 0.99, lambda 0.8, clip 10, epsilon 0.5 -> 0.01.
-
-Where this departs from pymarl, and why:
-
-- Critic inputs.  Our environments have no global state, so the critic of
-  agent ``i`` reads every agent's observation concatenated (each zero-padded
-  to ``D``; padded input weights start at zero), all agents' one-hot actions
-  with agent ``i``'s own block zeroed, and agent ``i``'s one-hot id.  pymarl
-  also feeds the state, agent ``i``'s own observation (already inside the
-  concatenation here) and all agents' previous actions; the previous actions
-  are dropped because our policies are feed-forward and the concatenated
-  observations already describe the step.
-- Policies.  Feed-forward per-agent policies (:class:`~maac_jax.networks.Policies`,
-  MAAC's, weights stacked over agents; batch norm in training mode during
-  updates, running statistics in rollouts) instead of pymarl's shared GRU
-  agent with id and last-action inputs, so the comparison with MAAC isolates
-  the critic and objective.  The policy loss is the mean over agents and
-  samples and one global-norm clip covers all policies, as pymarl's loss and
-  clip cover its one shared agent network.
-- Rewards.  Each agent has its own reward here; pymarl's team reward is
-  shared.  The critic's output for agent ``i`` learns agent ``i``'s returns.
-- Episode ends.  Only the time limit ends an episode.  pymarl's runner marks
-  an ``episode_limit`` end as non-terminal and selects actions at the final
-  state, so its last TD(lambda) return bootstraps from
-  ``Q_target(s_T, a_T)``; we do the same, with ``a_T`` drawn in the update
-  (the epsilon-floored policies at the true final observation, running batch
-  norm statistics, from the iteration's key) since our rollouts never act on
-  the final observation.  There is no padding, so pymarl's masks are all one.
-- Batch.  12 episodes per batch (our rollouts, as every method here), not
-  pymarl's 8.
-- Epsilon.  pymarl evaluates the schedule at ``t_env``, the environment
-  steps over all parallel environments, which grows only at the end of an
-  episode batch; so epsilon is constant within a batch.  We map it the same
-  way: for global step ``k`` (per rollout), ``t_env = (k - k % T) * R``, the
-  transitions of all previous batches; ``epsilon_anneal_steps`` is counted in
-  these transitions, like pymarl's ``epsilon_anneal_time``.  The same epsilon
-  floors the probabilities in acting and in the policy loss (pymarl's
-  ``mac.forward`` uses the epsilon its selector last set).
-- Size.  The critic's hidden size defaults to the one matching MAAC's
-  parameter count (``critic_hidden_dim = 0``) instead of 128.
+One critic shared by all agents gives agent ``i`` a value for each of its
+own actions with the others' fixed; the policies follow the advantage
+against the counterfactual baseline ``b_i = sum_u pi_i(u) Q_i(s, (u,
+a_-i))``, the critic regresses on TD(lambda) returns of a target critic,
+every update learns from the episode batch just collected (raw rewards, as
+pymarl's).  One iteration as ``oxwhirl/pymarl``'s ``COMALearner.train`` runs
+it, and the departures from pymarl: ``docs/methods.md``.
 """
 from __future__ import annotations
 
@@ -233,12 +169,12 @@ class COMACritic(nn.Module):
         return SharedDense(u, name="fc3")(x)
 
 
-def epsilon_at(config, k) -> jax.Array:
-    """The exploration floor at global step ``k`` (per rollout) of ``config`` (a ``TrainConfig``):
-    pymarl's linear schedule at ``t_env = (k - k % T) * R`` transitions (see the module docstring)."""
+def epsilon_at(config, t) -> jax.Array:
+    """The exploration floor at global step ``t`` (per rollout) of ``config`` (a ``TrainConfig``):
+    pymarl's linear schedule at ``t_env = (t - t % T) * R`` transitions (see the module docstring)."""
     m = config.method
-    k = jnp.asarray(k, jnp.int32)
-    t_env = (k - k % config.episode_length) * config.n_rollouts
+    t = jnp.asarray(t, jnp.int32)
+    t_env = (t - t % config.episode_length) * config.n_rollouts
     delta = (m.epsilon_start - m.epsilon_finish) / m.epsilon_anneal_steps
     return jnp.maximum(m.epsilon_finish, m.epsilon_start - delta * t_env.astype(jnp.float32))
 
@@ -369,9 +305,9 @@ def build_coma(config, env):
     def update_iteration(state, data, key):
         """One COMA iteration on the episode batch just collected (see the module docstring)."""
         batch = data.last_steps(length)  # [T, R, ...]
-        epsilon = epsilon_at(config, data.k)
+        epsilon = epsilon_at(config, data.step_index)
         n_rollouts = batch.obs.shape[1]
-        final_actions = act(state, batch.next_obs[-1], key, True, data.k)
+        final_actions = act(state, batch.next_obs[-1], key, True, data.step_index)
         obs = jnp.concatenate([batch.obs, batch.next_obs[-1:]])  # [T + 1, R, A, D]
         actions = jnp.concatenate([batch.action, final_actions[None]])
         target_q_all = critic.apply({"params": state.target_critic_params},

@@ -1,35 +1,13 @@
-"""The critics of the SAC baselines MADDPG+SAC and COMA+SAC.
+"""MADDPG+SAC and COMA+SAC: MAAC's soft actor-critic over a concatenating critic.
 
-Both are called like MAAC's critic, ``critic(obs [B, A, D], actions) -> (q
-[B, A], all_q [B, A, U], aux)`` with ``actions`` ``[B, A]`` integers or
-``[B, A, U]`` one-hot, so that :func:`maac_jax.methods.sac.make_sac_learner`
-trains them with MAAC's soft actor-critic objective and its multi-agent
-advantage baseline ``b_i = sum_a pi_i(a) Q_i(o, (a, a_-i))``: ``all_q[b, i]``
-holds agent ``i``'s value of each of its own actions with the other agents'
-actions fixed, and ``q`` is the entry of the action taken.
-
-The joint input of agent ``i``'s value is the concatenation ``o = [o_1, ...,
-o_N]`` of all agents' observations (their true entries only: the padding of
-the ``[B, A, D]`` layout is dropped, so a padded agent's network is the one
-built on its true size) and the other agents' one-hot actions ``a_j``, ``j !=
-i``.  As MAAC's critic encoders do, the input passes a batch norm without
-affine parameters and without running statistics (the batch's own); the
-norm is per feature, so the normalised ``o`` and ``a_j`` are computed once
-for all agents and shared between their inputs.  LeakyReLU as in MAAC.
-
-Both MLPs have two hidden layers of ``hidden_dim`` (``fc1``, ``fc2``) and an
-output layer of ``U`` values (``fc3``): the depth of MADDPG's critic in the
-authors' ``maddpg-pytorch`` and of pymarl's COMA critic, and of MAAC's own
-path from input to value (encoder, attention, ``head_fc1``, ``head_fc2``: two
-hidden representations before the output), so only the way the other agents
-are seen differs from MAAC.  ``hidden_dim`` is chosen by
-:mod:`maac_jax.methods.sizing` to match MAAC's parameter count.
-
-Initialisation is PyTorch's ``nn.Linear`` on the concatenated input (weights
-and biases uniform in ``+-1/sqrt(fan_in)``, ``fan_in`` the true input size);
-the first layer's kernel is kept in pieces (observations, actions, agent id)
-so that the shared observation part is multiplied once per sample, not once
-per agent.
+Both critics are called like MAAC's, ``critic(obs [B, A, D], actions) ->
+(q [B, A], all_q [B, A, U], aux)``, so that
+:func:`maac_jax.methods.sac.make_sac_learner` trains them with MAAC's
+objective and its multi-agent baseline.  :class:`ConcatenatingCritics`
+(MADDPG+SAC) has one network per agent on all observations and the other
+agents' actions; :class:`SharedCritic` (COMA+SAC) one network for all,
+told apart by an agent id.  Inputs, sizes and initialisation:
+``docs/methods.md``.
 """
 from __future__ import annotations
 

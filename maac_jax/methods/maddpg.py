@@ -1,97 +1,12 @@
 """MADDPG (Discrete) and DDPG (Discrete), as the MAAC authors' ``maddpg-pytorch`` runs them.
 
-The paper's MADDPG baseline is ``shariqiqbal2810/maddpg-pytorch`` in its
-discrete mode; this module follows that code (``algorithms/maddpg.py``,
-``utils/agents.py``, ``utils/networks.py``, ``utils/misc.py``).  Shapes: ``B``
-batch, ``A`` agents, ``D`` padded observation size, ``U`` actions.
-
-Networks.  Every policy and critic is the code's ``MLPNetwork``: an input
-``BatchNorm1d`` with affine weight 1 / bias 0 at init, ``fc1 -> ReLU -> fc2
--> ReLU -> fc3``, PyTorch ``nn.Linear`` init.  A policy reads its own
-observation and outputs logits ``[U]``.  ``maddpg``'s critic ``Q_i`` reads the
-concatenation of all agents' observations (true sizes, agent order) and then
-all agents' one-hot actions, ``[o_1, ..., o_A, a_1, ..., a_A]``; ``ddpg``'s
-reads ``[o_i, a_i]`` only (padded to ``[D + U]``, the padded kernel rows zero
-and never trained).  Critics always run in training mode in that code, so
-their batch norm uses the batch's statistics and their running statistics,
-never read, are not kept here.
-
-One update iteration (one pass of the code's ``for a_i in range(nagents)``
-loop in ``main.py``, then ``update_all_targets``), for agents ``i = 0 .. A-1``
-in order, each on a minibatch of its own:
-
-1. critic: ``y = r_i + gamma * Qbar_i(o', mu'(o'))`` where ``mu'(o')`` are the
-   target policies' greedy one-hot actions (``onehot_from_logits``; no done
-   mask: our episodes end only by the time limit, where the code's ``dones``
-   are 0 too); loss ``mean((Q_i(o, a) - y)^2)`` on the buffer's actions;
-   gradient clipped to ``critic_clip`` (the code's 0.5), one Adam step of
-   agent ``i``'s own optimiser.
-2. policy: agent ``i``'s action is the straight-through Gumbel-Softmax
-   sample of its logits (one-hot forward, the gradient of the soft sample at
-   ``gumbel_temperature``), the other agents' actions follow
-   ``other_actions`` (below); loss ``-mean(Q_i) + policy_reg *
-   mean(logits_i^2)`` through the critic just updated; gradient clipped to
-   ``policy_clip``, one Adam step.
-3. after all agents: soft update (``tau``) of every target policy and
-   critic, batch-norm affine weights included (they are parameters in
-   PyTorch; the running statistics are buffers and are not copied).
-
-``other_actions``:
-
-- ``current`` (default, the authors' code): agent ``j != i`` contributes
-  its *current* policy's greedy one-hot action on the batch's ``o_j``.
-- ``buffer`` (the MADDPG paper, ``openai/maddpg``): ``a_j`` as stored in the
-  sampled transition.
-
-Sequential order, reproduced exactly.  Agent ``i``'s policy update sees the
-policies of agents ``j < i`` already updated in this iteration, and every
-training-mode policy forward updates that policy's running batch-norm
-statistics: agent ``i``'s update moves the statistics of every target policy
-it evaluates (all of them for ``maddpg``, its own for ``ddpg``) and, with
-``current``, of every current policy (its own only otherwise).  What really
-depends on the order, and what does not, decides the program's shape:
-
-- agent ``i``'s critic update reads its own critic, the fixed target
-  networks and its minibatch only, so the ``A`` critic updates are one
-  batched update (each agent's gradient clipped and Adam-stepped on its own);
-- the input batch norm is each network's first layer, so the running
-  statistics after the ``A`` moves depend on the minibatches only: a fold of
-  precomputed means and variances in agent order;
-- agent ``i``'s policy loss reads the other agents' *current* policies only
-  with ``current``: then the policy updates are a ``lax.scan`` over the agent
-  index that slices agent ``i``'s weights and optimiser state out of the
-  stacked ones and writes them back; otherwise (``buffer``, ``ddpg``) they are
-  one batched update too.
-
-Each critic's first layer takes its input as two parts (observations,
-actions), which is the same product as on their concatenation, so that the
-policy loss's gradient never forms the observation columns' cotangent.  Cost
-against MAAC: every minibatch still needs all ``A`` target policies
-(``maddpg``) and, with ``current``, all ``A`` current policies, i.e. ``O(A^2)``
-policy forwards per iteration instead of ``O(A)``.
-
-Ties.  The code's ``onehot_from_logits`` marks *every* maximal entry
-(``logits == max``), so a tie gives a vector with several ones; here the
-first maximum gets the one (``argmax``).  With float logits from a network
-ties have probability ~0; the hard Gumbel sample takes the argmax of the
-soft sample, as the code does.
-
-Exploration in rollouts: the hard Gumbel-Softmax sample of the logits with
-the policies' running statistics (eval mode), i.e. a categorical sample
-(the argmax of the soft sample is that of ``logits + g`` at any
-temperature).  The code's ``init_noise_scale`` is never read in discrete
-mode.
-
-Defaults (the code's): lr 0.01 for policies and critics, tau 0.01, gamma
-0.95 (its ``MADDPG`` default), clips 0.5, buffer 1e6, batch 1024, an update
-round every 100 steps, rewards standardised by the mean/population std of
-all rewards held (its ``ReplayBuffer.sample(norm_rews=True)``).  Its update
-count is ``n_rollout_threads`` (12) iterations per round, hence
-``num_updates = 12``.  Hidden sizes: policies 128 (MAAC's), critics
-``critic_hidden_dim = 0``, i.e. matched to MAAC's parameter count
-(:mod:`maac_jax.methods.sizing`); ``--hidden-dim 64`` gives the code's setup.
-Departures from the code that the shared trainer makes: minibatches are drawn
-with replacement (the code's without).
+Per-agent MLP policies and critics (input batch norm with affine weights),
+straight-through Gumbel-Softmax policy gradients, agents updated in order,
+one Adam optimiser per network.  ``maddpg``'s critic reads every agent's
+observation and action, ``ddpg``'s its own.  What the code computes, the
+sequential order and how it is batched, and the departures from the
+reference: ``docs/methods.md``.  Shapes: ``B`` batch, ``A`` agents, ``D``
+padded observation size, ``U`` actions.
 """
 from __future__ import annotations
 

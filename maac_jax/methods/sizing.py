@@ -17,6 +17,11 @@ from __future__ import annotations
 import functools
 import math
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from maac_jax.buffer import Batch
 from maac_jax.environment import make_env
 from maac_jax.methods import get_method
 from maac_jax.methods.base import learner_param_counts
@@ -71,3 +76,45 @@ def resolve_sizes(config):
     if m.auto_critic_hidden and m.critic_hidden_dim == 0:
         return config.replace(method=m.replace(critic_hidden_dim=matched_critic_hidden(config)))
     return config
+
+
+class _RandomData:
+    """A stand-in for :class:`~maac_jax.methods.base.Data`: random transitions, padded entries zero."""
+
+    def __init__(self, env, n_rollouts: int, key):
+        self.env, self.n_rollouts, self.key = env, n_rollouts, key
+        self.step_index = env.default_params.max_steps - 1 if hasattr(env.default_params, "max_steps") else 0
+
+    def _batch(self, lead: tuple) -> Batch:
+        env = self.env
+        k_obs, k_next, k_act, k_rew = jax.random.split(self.key, 4)
+        mask = jnp.asarray(np.arange(env.max_obs_dim)[None, :] < np.asarray(env.obs_dims)[:, None], jnp.float32)
+        shape = lead + (env.n_agents, env.max_obs_dim)
+        return Batch(obs=jax.random.normal(k_obs, shape) * mask, next_obs=jax.random.normal(k_next, shape) * mask,
+                     action=jax.random.randint(k_act, lead + (env.n_agents,), 0, env.n_actions[0], jnp.int32),
+                     reward=jax.random.normal(k_rew, lead + (env.n_agents,)))
+
+    def sample(self, key, batch_size: int) -> Batch:
+        return self._batch((batch_size,))
+
+    def last_steps(self, n: int) -> Batch:
+        return self._batch((n, self.n_rollouts))
+
+
+def effective_param_counts(config, env) -> dict[str, int]:
+    """Trainable parameters per network without those that never train: the weights that start at zero
+    and that an update iteration on random transitions leaves at zero (the ones reading padded
+    observation entries, whose inputs and so gradients are always zero; see ``docs/methods.md``)."""
+    learner = get_method(config.method.name).build(config, env)
+    state = learner.init(jax.random.PRNGKey(0), jax.random.PRNGKey(1))
+    data = _RandomData(env, config.n_rollouts, jax.random.PRNGKey(2))
+    new, _ = jax.jit(lambda s: learner.update_iteration(s, data, jax.random.PRNGKey(3)))(state)
+    before, after = learner.parameters(state), learner.parameters(new)
+
+    def stuck(a, b):
+        a, b = np.asarray(a), np.asarray(b)
+        return int(np.sum((a == 0) & (b == 0)))
+
+    return {name: int(sum(np.size(x) for x in jax.tree.leaves(before[name])))
+            - sum(stuck(a, b) for a, b in zip(jax.tree.leaves(before[name]), jax.tree.leaves(after[name])))
+            for name in before}
