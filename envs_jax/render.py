@@ -8,8 +8,10 @@ seaborn's default ("deep"), which the reference uses.
 """
 from __future__ import annotations
 
+
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from envs_jax.coop_nav import CooperativeNavigation
@@ -97,8 +99,6 @@ def unstack(states, i: int | None = None):
     returns); with ``i`` given, the second axis is the rollout (``scan`` over
     ``vmap``-ped steps) and rollout ``i`` is taken.
     """
-    import jax
-
     leaves = jax.tree.leaves(states)
     n = leaves[0].shape[0]
     return [jax.tree.map(lambda x: x[t] if i is None else x[t, i], states) for t in range(n)]

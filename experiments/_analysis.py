@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -244,7 +245,6 @@ def plot_curves(curves: Curves, out_png, title: str, window: int | None = None, 
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     caption = curves_caption(max(n_seeds), w, rollouts)
-    import textwrap
 
     fig.text(0.01, 0.01, "\n".join(textwrap.wrap(caption, 120)), fontsize=7, va="bottom")
     fig.tight_layout(rect=(0, 0.07, 1, 1))
@@ -266,7 +266,6 @@ def plot_scalability(points: dict[str, list[tuple[int, float, float]]], out_png,
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    import textwrap
 
     fig.text(0.01, 0.01, "\n".join(textwrap.wrap(caption, 110)), fontsize=7, va="bottom")
     fig.tight_layout(rect=(0, 0.08, 1, 1))
@@ -296,7 +295,6 @@ def plot_entropy(episodes: np.ndarray, entropy: np.ndarray, agents: list[int], a
         axes[k // cols][k % cols].axis("off")
     axes[0][0].set_ylabel("attention entropy (nats)")
     axes[0][0].legend(fontsize=7)
-    import textwrap
 
     fig.suptitle("\n".join(textwrap.wrap(title, 40 * cols)), fontsize=10)
     fig.tight_layout()
@@ -327,7 +325,6 @@ def plot_attention_matrices(matrix: np.ndarray, out_png, title: str, row_names: 
             if r == 0:
                 ax.set_title(f"head {h}", fontsize=9)
     fig.colorbar(im, ax=axes, shrink=0.6, label="mean attention weight")
-    import textwrap
 
     fig.suptitle("\n".join(textwrap.wrap(title, 25 * heads + 10)), fontsize=9)
     fig.savefig(out_png)

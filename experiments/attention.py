@@ -24,6 +24,7 @@ the run (default: all).
 """
 from __future__ import annotations
 
+
 import argparse
 import csv
 import json
@@ -32,7 +33,11 @@ import re
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+import envs_jax
 
 from maac_jax.checkpoint import CheckpointError
 
@@ -147,9 +152,6 @@ def critic_weights(trainer, critic_params, obs, actions):
 
 def collect_episodes(trainer, learner_state, n_episodes: int, key):
     """Greedy episodes: ``(obs [E, T, A, D], actions [E, T, A], tower_rover [E, P])``."""
-    import jax
-    import jax.numpy as jnp
-
     env, length = trainer.env, trainer.config.episode_length
     params = env.default_params.replace(max_steps=length)
 
@@ -175,8 +177,6 @@ def collect_episodes(trainer, learner_state, n_episodes: int, key):
 def rover_analysis(run_dir: Path, out: Path, n_episodes: int, seed: int, seeds=None, step=None, log=print,
                    weights_fn=None):
     """(b) on the run's latest checkpoint; returns the :func:`rover_attention` result and the figure."""
-    import jax
-
     from experiments._analysis import plot_attention_matrices
     from experiments.evaluate import load_policies
 
@@ -255,7 +255,6 @@ def main(argv=None) -> int:
             raise ValueError(f"{args.run_dir} is not a run folder (no config.json)")
         config = json.loads(cfg_path.read_text())["config"]
         env, kw = config["env"], config["env_kwargs"]
-        import envs_jax
 
         n_agents = envs_jax.make(env, **kw).n_agents
         out = args.out or args.run_dir / "attention"

@@ -18,6 +18,7 @@ from maac_jax.checkpoint import CheckpointError
 from maac_jax.cli import add_arguments, flat_fields, from_args
 from experiments import _early_signals
 from maac_jax.methods import METHODS, default_config, get_method
+from maac_jax.plotting import plot_learning_curve
 from maac_jax.runner import Run, RunOptions, new_run_dir, read_run_config
 from maac_jax.stopping import RunInterrupted, request_stop, stop_on_signals
 
@@ -217,8 +218,6 @@ def _gather(folder: Path, processes: distributed.Processes, plot: bool) -> Path:
               "process folder is there)", file=sys.stderr)
         return folder
     if plot:
-        from maac_jax.plotting import plot_learning_curve
-
         config, _ = read_run_config(folder)
         plot_learning_curve(top / "metrics.csv", top / "learning_curve.png",
                             title=f"{config.method.name} on {config.env} ({processes.num_processes} processes)")

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import csv
 import functools
+import importlib
 import json
 import re
 import time
@@ -321,8 +323,6 @@ def train_comparison(directory, progress: bool = True, tensorboard: bool | None 
 def collect_curves(directory, labels=None):
     """The comparison's curves from its runs' ``metrics.csv`` (batches up to each run's length);
     ``labels`` limits them to those methods."""
-    import csv
-
     directory = Path(directory)
     spec = load_comparison(directory)
     rows = []
@@ -419,8 +419,6 @@ def plot_outputs(directory, window: int | None = None, log=print, final_episodes
 
 
 def _write_final(directory: Path, name: str, stats: dict, title: str, what: str) -> dict:
-    import csv
-
     caption = (f"Final reward of {title}: per method the mean ± standard error over seeds of each seed's "
                f"mean reward over {what}; reward: per agent the episode return averaged over the "
                f"batch's rollouts, averaged over agents.")
@@ -436,8 +434,6 @@ def _write_final(directory: Path, name: str, stats: dict, title: str, what: str)
 # -- command line ------------------------------------------------------------------------------------
 def env_options_of(env: str):
     """The env-size flags of ``python -m experiments.<env>``."""
-    import importlib
-
     return importlib.import_module(f"experiments.{env}")._env_options
 
 

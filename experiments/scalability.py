@@ -34,6 +34,8 @@ import math
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments import comparison
@@ -64,9 +66,6 @@ def size_label(env: str, kwargs: dict) -> str:
 # -- the random policy -----------------------------------------------------------------------
 def random_policy_return(config, n_episodes: int, seed: int = 0) -> dict:
     """Mean episode reward (per agent, averaged over agents) of uniformly random actions in ``config``'s env."""
-    import jax
-    import jax.numpy as jnp
-
 
     env = make_env(config)
     length = config.episode_length

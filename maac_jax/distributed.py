@@ -36,11 +36,14 @@ Where the processes come from: ``--coordinator HOST:PORT --num-processes P
 """
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import json
 import os
 from pathlib import Path
+
+import jax
 
 from maac_jax.metrics import write_summary
 
@@ -123,7 +126,6 @@ def initialize(processes: Processes, timeout_s: int = 300) -> None:
     """
     if not processes.multi:
         return
-    import jax
 
     jax.distributed.initialize(coordinator_address=processes.coordinator, num_processes=processes.num_processes,
                                process_id=processes.process_id, initialization_timeout=timeout_s)
@@ -145,7 +147,6 @@ def release() -> None:
     if xla_bridge.backends_are_initialized():
         raise RuntimeError("distributed.release() after a JAX device was created: that device belongs to the "
                            "multi-process runtime (a bug in the caller: agree and share before touching devices)")
-    import jax
 
     jax.distributed.shutdown()
     state.global_state.process_id, state.global_state.num_processes = 0, 1
@@ -281,8 +282,6 @@ def merge(run_dir, num_processes: int) -> list[str]:
 
 def main(argv=None) -> int:
     """``python -m maac_jax.distributed merge RUN_DIR``: merges a multi-process run's folders (see :func:`merge`)."""
-    import argparse
-
     p = argparse.ArgumentParser(prog="python -m maac_jax.distributed",
                                 description="merge the process folders of a multi-process run")
     p.add_argument("command", choices=["merge"])

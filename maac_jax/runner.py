@@ -41,8 +41,10 @@ from maac_jax.config import TrainConfig
 from maac_jax.methods import config_from_dict
 from maac_jax.methods.sizing import resolve_sizes
 from maac_jax.metrics import Progress, metric_columns, metric_rows, truncate_metrics, write_rows, write_summary
+from maac_jax.plotting import plot_learning_curve
 from maac_jax.programs import compiled, fresh_buffers
 from maac_jax.stopping import RunInterrupted, stop_on_signals, stop_requested
+from maac_jax.tensorboard import TensorBoardLogger, check_available
 from maac_jax.train import seed_keys
 
 
@@ -87,8 +89,6 @@ class RunOptions:
 
     def __post_init__(self):
         if self.tensorboard:
-            from maac_jax.tensorboard import check_available
-
             check_available()
         for name in ("n_episodes", "n_seeds", "chunk_batches", "keep_checkpoints"):
             v = getattr(self, name)
@@ -330,16 +330,12 @@ class Run:
             self.save()
         self.write_summary()
         if opt.plot:
-            from maac_jax.plotting import plot_learning_curve
-
             plot_learning_curve(self.metrics_path, self.run_dir / "learning_curve.png",
                                 title=f"{cfg.method.name} on {cfg.env} ({opt.n_seeds} seed(s))")
         return self.run_dir
 
     def _tensorboard(self, first_batch: int):
         if getattr(self, "_tb", None) is None:
-            from maac_jax.tensorboard import TensorBoardLogger
-
             self._tb = TensorBoardLogger(self.run_dir, self.config.n_rollouts, first_batch)
         return self._tb
 

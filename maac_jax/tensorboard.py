@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import re
+import struct
 from pathlib import Path
 
 # CSV column (regular expression) -> the original code's tag (``\1``, ``\2``: agent, head).
@@ -96,8 +97,6 @@ def read_scalars(directory) -> dict[str, list[tuple[int, float]]]:
     Parses the TFRecord framing directly with tensorboardX's protobufs, so
     that the ``tensorboard`` package is not needed.
     """
-    import struct
-
     from tensorboardX.proto.event_pb2 import Event
 
     out: dict[str, list[tuple[int, float]]] = {}
