@@ -18,6 +18,8 @@ from maac_jax.config import SHARED_FIELDS, TrainConfig, field_docs
 from maac_jax.methods import METHODS, get_method
 
 _NOT_OPTIONS = ("env", "env_kwargs")
+# ``--hidden-dim N``: both hidden sizes of an actor-critic method (unless a method has a field of that name).
+SHORTHAND = "hidden_dims_shorthand"
 
 
 def flat_fields(config: TrainConfig) -> dict:
@@ -91,19 +93,20 @@ def add_arguments(parser: argparse.ArgumentParser, defaults: TrainConfig, every_
             _add(others, name, hint, f"{doc} (used by {', '.join(users)})")
         else:
             _add(parser, name, hint, argparse.SUPPRESS)
-    if {"pol_hidden_dim", "critic_hidden_dim"} <= spec.uses or every_method:
-        parser.add_argument("--hidden-dim", dest="hidden_dim", type=int, default=argparse.SUPPRESS, metavar="INT",
+    if ({"pol_hidden_dim", "critic_hidden_dim"} <= spec.uses or every_method) and "hidden_dim" not in fields:
+        parser.add_argument("--hidden-dim", dest=SHORTHAND, type=int, default=argparse.SUPPRESS, metavar="INT",
                             help="shorthand for --pol-hidden-dim N --critic-hidden-dim N (e.g. maddpg-pytorch's 64)")
 
 
 def explicit_fields(args: argparse.Namespace) -> dict:
     """The config fields given on the command line (see :func:`add_arguments`)."""
     values = {name: getattr(args, name) for name in all_fields() if hasattr(args, name)}
-    if hasattr(args, "hidden_dim"):
+    if hasattr(args, SHORTHAND):
+        width = getattr(args, SHORTHAND)
         for name in ("pol_hidden_dim", "critic_hidden_dim"):
-            if name in values and values[name] != args.hidden_dim:
-                raise ValueError(f"--hidden-dim {args.hidden_dim} contradicts --{name.replace('_', '-')} {values[name]}")
-            values[name] = args.hidden_dim
+            if name in values and values[name] != width:
+                raise ValueError(f"--hidden-dim {width} contradicts --{name.replace('_', '-')} {values[name]}")
+            values[name] = width
     return values
 
 
