@@ -49,7 +49,7 @@ class TrainState:
     Attributes:
       learner: the method's state, a pytree of its own design (weights,
         targets, optimiser states, counters; e.g.
-        :class:`~maac_jax.methods.sac.SACState`).
+        :class:`~maac_jax.methods.base.ActorCriticState`).
       buffer: replay buffer contents.
       env_state: ``[R]``-batched environment states (with time limit).
       obs: ``[R, A, D]`` observation each rollout acts on next.

@@ -26,7 +26,8 @@ from maac_jax.methods import get_method
 from maac_jax.methods.critics import (COMA_SHARED_PARAMS, ConcatenatingCritics, SharedCritic, maddpg_sac_critic,
                                       other_agents, true_entries)
 from maac_jax.methods.maac import MAACConfig
-from maac_jax.methods.sac import SACConfig, SACState, loss_config, make_losses
+from maac_jax.methods.base import ActorCriticState
+from maac_jax.methods.sac import SACConfig, loss_config, make_losses
 from maac_jax.methods.sizing import _maac_reference, matched_critic_hidden, param_counts
 from maac_jax.networks import Policies
 from maac_jax.optim import global_norm
@@ -339,7 +340,7 @@ def test_update_iteration_scales_shared_gradients(method):
     s = setup(method, "rover-h12")
     assert tuple(env.obs_dims) == s.dims
     state = learner.init(*jax.random.split(jax.random.PRNGKey(0)))
-    assert isinstance(state, SACState)
+    assert isinstance(state, ActorCriticState)
     state = state.replace(critic_params=s.critic_params(51), target_critic_params=s.critic_params(52),
                           policy_params=s.policy_params(53), target_policy_params=s.policy_params(54))
     batch, key = s.batch(55), jax.random.PRNGKey(56)

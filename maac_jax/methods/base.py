@@ -9,8 +9,8 @@ which targets it keeps.  It is registered by name in :mod:`maac_jax.methods`
 as a :class:`MethodSpec`, whose ``build(config, env)`` returns a
 :class:`Learner` of pure functions.
 
-The method's state is one pytree of its own design (e.g.
-:class:`~maac_jax.methods.sac.SACState`), held in ``TrainState.learner``;
+The method's state is one pytree of its own design (the actor-critic
+methods share :class:`ActorCriticState`; COMA has its own), held in ``TrainState.learner``;
 the trainer carries it without looking inside.
 """
 from __future__ import annotations
@@ -20,6 +20,7 @@ from typing import Any, Callable, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from maac_jax.config import SHARED_FIELDS, MethodConfig, TrainConfig
 
@@ -44,6 +45,29 @@ class Data:
         """The last ``n`` steps of all rollouts in time order: a Batch with leading axes ``[n, R]``
         (raw rewards)."""
         return self.buffer.last_steps(self.state, self.step_index, n)
+
+
+@struct.dataclass
+class ActorCriticState:
+    """The state of an actor-critic method (the SAC family's and MADDPG's; COMA keeps its own).
+
+    Attributes:
+      policy_params / policy_stats: stacked policy weights and running
+        batch-norm statistics (``[A, D]`` mean and var).
+      target_policy_params / target_policy_stats: the target policies.
+      critic_params / target_critic_params: the critic(s) and their targets.
+      policy_opt / critic_opt: the optimisers' states (MADDPG's: one per
+        agent, stacked on the agent axis).
+    """
+
+    policy_params: Any
+    policy_stats: Any
+    target_policy_params: Any
+    target_policy_stats: Any
+    critic_params: Any
+    target_critic_params: Any
+    policy_opt: Any
+    critic_opt: Any
 
 
 class Learner(NamedTuple):

@@ -20,10 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from flax import struct
-
 from maac_jax.config import MethodConfig, require
-from maac_jax.methods.base import Learner
+from maac_jax.methods.base import ActorCriticState, Learner
 from maac_jax.methods.critics import true_entries
 from maac_jax.methods.sac import check_critic_hidden
 from maac_jax.networks import BN_MOMENTUM, StackedDense, batch_norm, input_mask
@@ -90,28 +88,6 @@ class MADDPGConfig(DDPGConfig):
         super().validate()
         if self.other_actions not in ("current", "buffer"):
             raise ValueError(f"other_actions must be 'current' or 'buffer', got {self.other_actions!r}")
-
-
-@struct.dataclass
-class MADDPGState:
-    """MADDPG's (and DDPG's) state: per-agent networks stacked on the agent axis, one optimiser each.
-
-    Attributes:
-      policy_params / policy_stats: policy weights (input batch norm's affine
-        parameters included) and running batch-norm statistics.
-      target_policy_params / target_policy_stats: the target policies.
-      critic_params / target_critic_params: the critics and their targets.
-      policy_opt / critic_opt: the optimisers' states, ``[A]``-stacked.
-    """
-
-    policy_params: Any
-    policy_stats: Any
-    target_policy_params: Any
-    target_policy_stats: Any
-    critic_params: Any
-    target_critic_params: Any
-    policy_opt: Any
-    critic_opt: Any
 
 
 GUMBEL_EPS = 1e-20  # the code's sample_gumbel eps
@@ -399,13 +375,13 @@ def make_learner(config, env, centralised: bool):
         cparams = nets.critic.init(k_crit, nets.critic_inputs(dummy_obs, jnp.zeros((2, n_agents, n_actions))),
                                    train=True)["params"]
         # one optimiser per agent, as the code's: states stacked on the agent axis
-        return MADDPGState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
+        return ActorCriticState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
                            target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
                            critic_params=cparams, target_critic_params=cparams,
                            policy_opt=jax.vmap(policy_tx.init)(pvars["params"]),
                            critic_opt=jax.vmap(critic_tx.init)(cparams))
 
-    def act(state: MADDPGState, obs, key, explore: bool, step=None):
+    def act(state: ActorCriticState, obs, key, explore: bool, step=None):
         """Actions ``[..., A]`` for ``obs [..., A, D]`` (running statistics): exploring, the hard
         Gumbel-Softmax sample (a categorical sample of the logits); else greedy."""
         del step

@@ -19,11 +19,10 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 
 from maac_jax.buffer import Batch
 from maac_jax.config import MethodConfig, require
-from maac_jax.methods.base import Learner
+from maac_jax.methods.base import ActorCriticState, Learner
 from maac_jax.networks import Policies
 from maac_jax.optim import (global_norm, per_agent_clip, per_agent_norm, soft_update, torch_adam,
                             torch_clip_by_global_norm)
@@ -78,28 +77,6 @@ def check_critic_hidden(config) -> None:
                          f"got {config.critic_hidden_dim}")
     if not config.auto_critic_hidden and config.critic_hidden_dim < 1:
         raise ValueError(f"critic_hidden_dim must be >= 1 for method {config.name}, got {config.critic_hidden_dim}")
-
-
-@struct.dataclass
-class SACState:
-    """The SAC learner's state.
-
-    Attributes:
-      policy_params / policy_stats: stacked policy weights and running
-        batch-norm statistics (``[A, D]`` mean and var).
-      target_policy_params / target_policy_stats: the target policies.
-      critic_params / target_critic_params: the critic and its target.
-      policy_opt / critic_opt: the optimisers' states.
-    """
-
-    policy_params: Any
-    policy_stats: Any
-    target_policy_params: Any
-    target_policy_stats: Any
-    critic_params: Any
-    target_critic_params: Any
-    policy_opt: Any
-    critic_opt: Any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,16 +196,16 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
     critic_tx = critic_optimizer(m, n_agents)
     policy_tx = policy_optimizer(m)
 
-    def init(k_pol, k_crit) -> SACState:
+    def init(k_pol, k_crit) -> ActorCriticState:
         dummy_obs = jnp.zeros((2, n_agents, obs_dim))
         pvars = policy.init(k_pol, dummy_obs, train=False)
         cparams = critic.init(k_crit, dummy_obs, jnp.zeros((2, n_agents), jnp.int32))["params"]
-        return SACState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
+        return ActorCriticState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
                         target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
                         critic_params=cparams, target_critic_params=cparams,
                         policy_opt=policy_tx.init(pvars["params"]), critic_opt=critic_tx.init(cparams))
 
-    def act(state: SACState, obs, key, explore: bool, step=None):
+    def act(state: ActorCriticState, obs, key, explore: bool, step=None):
         """Actions ``[..., A]`` for observations ``[..., A, D]`` (running BN statistics): sampled from
         the policies when exploring, else their argmax."""
         del step
@@ -237,7 +214,7 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
 
-    def update_iteration(state: SACState, data, key):
+    def update_iteration(state: ActorCriticState, data, key):
         """One critic update, one policy update and a soft target update."""
         k_sample, k_critic, k_policy = jax.random.split(key, 3)
         batch = data.sample(k_sample, config.batch_size)
