@@ -27,6 +27,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from flax import struct
 
@@ -218,8 +219,28 @@ def torch_rmsprop(params, grads, square_avg, lr):
     return params, square_avg
 
 
-def loop_update(config, state, batch, final_actions, k):
-    """One COMA iteration as pymarl's ``COMALearner.train`` runs it, in numpy loops."""
+def loop_policy_metrics(params, obs, actions, q_all, epsilon, dims=DIMS):
+    """``(entropy [A], advantage_mean)``: the entropy of each agent's unfloored policy (mean over
+    samples) and the mean over samples and agents of ``Q_i(a) - sum_u pi_i(u) Q_i(u)`` with the
+    epsilon-floored ``pi``; float64 numpy, loops over agents and samples."""
+    logits = L.policy_logits(np, params, obs, dims)
+    entropy, advantages = np.zeros(len(dims)), []
+    for i in range(len(dims)):
+        for b in range(obs.shape[0]):
+            z = np.exp(logits[i][b] - np.max(logits[i][b]))
+            p = z / np.sum(z)
+            entropy[i] -= np.sum(p * np.log(p)) / obs.shape[0]
+            pi = (1 - epsilon) * p + epsilon / U
+            advantages.append(q_all[b, i, int(actions[b, i])] - np.sum(pi * q_all[b, i]))
+    return entropy, np.mean(advantages)
+
+
+def loop_update(config, state, batch, final_actions, k, square_avg=None):
+    """One COMA iteration as pymarl's ``COMALearner.train`` runs it, in numpy loops.
+
+    ``square_avg``: the RMSprop square averages ``dict(critic=..., policy=...)`` the optimisers carry
+    from earlier iterations (``None``: fresh optimisers, zeros); the new ones are returned under
+    ``critic_square_avg`` / ``policy_square_avg``."""
     eps = max(config.epsilon_finish, config.epsilon_start - (config.epsilon_start - config.epsilon_finish)
               / config.epsilon_anneal_steps * (k // T) * T * R)
     obs, actions = np.asarray(batch.obs, np.float64), np.asarray(batch.action)
@@ -236,7 +257,7 @@ def loop_update(config, state, batch, final_actions, k):
     targets = loop_td_lambda(rewards, target_q, config.gamma, config.td_lambda)
 
     cp = L.to64(state.critic_params)
-    sq = jax.tree.map(np.zeros_like, cp)
+    sq = jax.tree.map(np.zeros_like, cp) if square_avg is None else L.to64(square_avg["critic"])
     q_all = np.zeros((T, R, A, U))
     log = dict(critic_loss=[], critic_grad_norm=[], td_error_abs=[])
     for t in reversed(range(T)):
@@ -254,7 +275,9 @@ def loop_update(config, state, batch, final_actions, k):
     policy_loss = loop_policy_loss(pp, flat(obs), flat(actions), flat(q_all), eps)
     pgrads, pnorm = torch_clip(loop_policy_grad(pp, flat(obs), flat(actions), flat(q_all), eps),
                                config.grad_norm_clip)
-    pp, _ = torch_rmsprop(pp, pgrads, jax.tree.map(np.zeros_like, pp), config.pi_lr)
+    entropy, advantage_mean = loop_policy_metrics(pp, flat(obs), flat(actions), flat(q_all), eps)
+    psq = jax.tree.map(np.zeros_like, pp) if square_avg is None else L.to64(square_avg["policy"])
+    pp, psq = torch_rmsprop(pp, pgrads, psq, config.pi_lr)
     stats = dict(input_norm=L.running_stats(L.to64(state.policy_stats["input_norm"]), flat(obs)))
 
     updates = int(state.extra["critic_updates"]) + T
@@ -262,10 +285,11 @@ def loop_update(config, state, batch, final_actions, k):
     refresh = (updates - last) / config.target_update_interval >= 1.0  # pymarl's test
     target = cp if refresh else target_p
     metrics = {name: np.mean(v) for name, v in log.items()}
-    metrics.update(policy_loss=policy_loss, policy_grad_norm=pnorm, epsilon=eps)
+    metrics.update(policy_loss=policy_loss, policy_grad_norm=pnorm, epsilon=eps, entropy=entropy,
+                   advantage_mean=advantage_mean)
     return dict(critic_params=cp, policy_params=pp, policy_stats=stats, target_critic_params=target,
                 critic_updates=updates, last_target_update=updates if refresh else last,
-                targets=targets, q_all=q_all), metrics
+                targets=targets, q_all=q_all, critic_square_avg=sq, policy_square_avg=psq), metrics
 
 
 # ----------------------------------------------------------------------------
@@ -481,6 +505,64 @@ def test_update_iteration_against_loops(clip):
     for name, value in want_metrics.items():
         np.testing.assert_allclose(metrics[name], value, **VALUE_TOL, err_msg=name)
     np.testing.assert_allclose(metrics["epsilon"], 0.5 - 0.49 * 18 / 50, rtol=1e-6)
+
+
+def learner_of(state):
+    """The learner's fields of a state (the one place the new tests read them)."""
+    return state
+
+
+def with_learner(state, **fields):
+    return state.replace(**fields)
+
+
+def rms_square_avg(opt):
+    """The RMSprop square averages inside an optimiser state."""
+    is_rms = lambda x: isinstance(x, optax.ScaleByRmsState)  # noqa: E731
+    (rms,) = [x for x in jax.tree.leaves(opt, is_leaf=is_rms) if is_rms(x)]
+    return rms.nu
+
+
+def test_two_iterations_carry_the_optimiser_states_against_loops():
+    """Two consecutive iterations (batches 0 and 1: two epsilons; interval 5: the target is refreshed in the
+    second only) against the loop chained the same way, the second loop iteration starting from the first's
+    RMSprop square averages (critic and policy): parameters, statistics, target, both optimisers' square
+    averages and every metric, the entropy and the advantage included."""
+    config, lrn = learner(target_update_interval=5, epsilon_anneal_steps=50)
+    rng = np.random.default_rng(16)
+    state = initial_state(lrn, 16)
+    # policies far from uniform, so that pi-weighting the baseline and the epsilon floor both show
+    pp = jax.tree.map(np.array, learner_of(state).policy_params)
+    pp["fc3"]["kernel"] *= 6.0
+    pp["fc3"]["bias"] = rng.uniform(-1.5, 1.5, pp["fc3"]["bias"].shape).astype(np.float32)
+    state = with_learner(state, policy_params=jax.tree.map(jnp.asarray, pp))
+    step = jax.jit(lambda s, b, k, key: lrn.update_iteration(s, FakeData(b, k), key))
+    loop_state, square = state, None
+    for it, (k, key) in enumerate([(T - 1, jax.random.PRNGKey(17)), (2 * T - 1, jax.random.PRNGKey(18))]):
+        batch = random_batch(rng)
+        f = learner_of(state)
+        final_actions = np.asarray(lrn.act_exploration(f.policy_params, f.policy_stats, batch.next_obs[-1], key, k))
+        state, metrics = step(state, batch, k, key)
+        want, want_metrics = loop_update(config, learner_of(loop_state), batch, final_actions, k, square)
+        square = dict(critic=want["critic_square_avg"], policy=want["policy_square_avg"])
+        extra = dict(critic_updates=want["critic_updates"], last_target_update=want["last_target_update"])
+        loop_state = with_learner(loop_state, critic_params=want["critic_params"], policy_params=want["policy_params"],
+                                  policy_stats=want["policy_stats"], target_critic_params=want["target_critic_params"],
+                                  extra=extra)
+        got = learner_of(state)
+        for name, tol in (("critic_params", GRAD_TOL), ("policy_params", GRAD_TOL), ("policy_stats", VALUE_TOL),
+                          ("target_critic_params", GRAD_TOL)):
+            tree_close(getattr(got, name), want[name], err_msg=f"iteration {it}: {name}", **tol)
+        for name in ("critic", "policy"):
+            tree_close(rms_square_avg(getattr(got, f"{name}_opt")), square[name], rtol=1e-4, atol=1e-12,
+                       err_msg=f"iteration {it}: {name}_opt square averages")
+        assert {n: int(v) for n, v in got.extra.items()} == extra == dict(
+            critic_updates=T * (it + 1), last_target_update=0 if it == 0 else 2 * T)
+        assert set(want_metrics) == set(lrn.metric_names) == set(metrics)
+        for name, value in want_metrics.items():
+            np.testing.assert_allclose(metrics[name], value, **VALUE_TOL, err_msg=f"iteration {it}: {name}")
+        chex.assert_shape(metrics["entropy"], (A,))
+    np.testing.assert_allclose(metrics["epsilon"], 0.5 - 0.49 * T * R / 50, rtol=1e-6)
 
 
 def test_target_refresh_interval():

@@ -26,7 +26,7 @@ from maac_jax.methods.critics import (COMA_SHARED_PARAMS, COMACritic, MADDPGCrit
                                       true_entries)
 from maac_jax.methods.sac import SAC_FIELDS, loss_config
 from maac_jax.methods.sizing import _maac_reference, matched_critic_hidden, param_counts
-from maac_jax.networks import Policies
+from maac_jax.networks import Policies, attention_entropy
 from maac_jax.optim import global_norm
 from maac_jax.train import make_env
 
@@ -385,3 +385,55 @@ def test_parameter_count_matches_maac(method, env_name):
     else:
         s, h = sum(dims), hidden
         assert critic == (s + n * U + n) * h + h + h * h + h + h * U + U
+
+
+# ----------------------------------------------------------------------------
+# MAAC (Uniform) from the registry.  The one place these tests build configs and touch the learner's fields.
+
+
+def uniform_test_config(method, **kw):
+    return default_config("rover_tower", method=method, env_kwargs={"n_pairs": 2, "n_landmarks": 3}, n_rollouts=2,
+                          n_episodes=2, episode_length=5, buffer_size=40, batch_size=16, pol_hidden_dim=8,
+                          critic_hidden_dim=8, attend_heads=2, **kw)
+
+
+def make_learner_state(fields):
+    return LearnerState(**fields)
+
+
+def learner_of(state):
+    return state
+
+
+def with_learner(state, **fields):
+    return state.replace(**fields)
+
+
+def test_maac_uniform_from_the_registry_attends_uniformly_in_a_real_update():
+    """``maac_uniform`` built through the registry: after one update iteration the attention entropy is
+    ``log(N - 1)`` in every head and agent (every weight ``1/(N-1)``; the ``1e-8`` inside the log shifts it
+    by ``~(N - 1) 1e-8``).  The same critic with learnt attention gives much lower entropies on that batch,
+    so the check is not an accident of flat attention logits."""
+    config = uniform_test_config("maac_uniform")
+    env = make_env(config)
+    n, dims = env.n_agents, tuple(env.obs_dims)
+    learner = get_method("maac_uniform").build(config, env)
+    state = make_learner_state(jax.jit(learner.init)(*jax.random.split(jax.random.PRNGKey(0))))
+    cp = jax.tree.map(np.asarray, learner_of(state).critic_params)
+    rng = np.random.default_rng(1)
+    for name in ("key", "selector"):  # large attention logits: a learnt softmax would be far from uniform
+        cp[name] = (rng.uniform(-1, 1, cp[name].shape) * 3.0).astype(np.float32)
+    state = with_learner(state, critic_params=cp)
+    rng = np.random.default_rng(2)
+    batch = Batch(obs=L.make_obs(rng, 16, dims), action=rng.integers(0, U, (16, n)).astype(np.int32),
+                  reward=rng.normal(size=(16, n)).astype(np.float32), next_obs=L.make_obs(rng, 16, dims))
+    update = jax.jit(lambda st, k: learner.update_iteration(st, FixedData(batch), k))
+    new, metrics = update(state, jax.random.PRNGKey(3))
+    assert set(metrics) == set(learner.metric_names) and "attention_entropy" in metrics
+    assert not np.allclose(np.asarray(learner_of(new).critic_params["head_fc2"]["bias"]), cp["head_fc2"]["bias"])
+    entropy = np.asarray(metrics["attention_entropy"])
+    chex.assert_shape(entropy, (2, n))
+    np.testing.assert_allclose(entropy, np.full((2, n), np.log(n - 1)), rtol=0, atol=1e-6)
+    learnt = learner.critic.clone(uniform_attention=False)
+    weights = jax.jit(lambda p: learnt.apply({"params": p}, batch.obs, batch.action)[2]["weights"])(cp)
+    assert np.max(np.log(n - 1) - np.asarray(attention_entropy(weights))) > 0.05
