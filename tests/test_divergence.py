@@ -8,13 +8,29 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from experiments import coop_nav
 from experiments.common import DIVERGED_EXIT
 from experiments.common import main as train_main
 from maac_jax.checkpoint import Checkpointer
+from maac_jax.methods.base import LEARNER_FIELDS
 from maac_jax.runner import Run, RunOptions
+from maac_jax.train import learner_is_finite, make_train
 from test_methods import tiny_config
+
+
+# The one place these tests build configs and read or replace the learner's fields of a TrainState.
+def config_of(method):
+    return tiny_config(method)
+
+
+def learner_of(state):
+    return state
+
+
+def with_learner(state, **fields):
+    return state.replace(**fields)
 
 
 def finite_tree(tree) -> bool:
@@ -58,8 +74,9 @@ def test_a_huge_learning_rate_stops_every_seed_at_its_last_finite_state(tmp_path
     assert [d["seed"] for d in json.loads((run_dir / "summary.json").read_text())["diverged"]] == [0, 1]
 
 
-def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_path):
-    config = tiny_config("maac")
+@pytest.mark.parametrize("method", ["maac", "maddpg", "coma"])  # one of each kind: SAC, MADDPG, on-policy
+def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_path, method):
+    config = config_of(method)
     opts = dict(chunk_batches=1, checkpoint_every=1, progress=False, plot=False)
     run = Run.create(config, RunOptions(n_seeds=2, **opts), tmp_path / "both")
     original = run._chunk_fn
@@ -70,10 +87,10 @@ def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_
 
         def poisoned(state, first, start):
             calls["n"] += 1
-            if calls["n"] == 3:  # seed 0's weights turn NaN inside the third chunk
-                leaf = state.critic_params["head_fc2"]["bias"]
-                state = state.replace(critic_params={**state.critic_params, "head_fc2": {
-                    **state.critic_params["head_fc2"], "bias": leaf.at[0].set(jnp.nan)}})
+            if calls["n"] == 3:  # seed 0's weights turn NaN inside the third chunk (the critic's first leaf)
+                leaves, tree = jax.tree.flatten(learner_of(state).critic_params)
+                leaves[0] = leaves[0].at[0].set(jnp.nan)
+                state = with_learner(state, critic_params=jax.tree.unflatten(tree, leaves))
             return fn(state, first, start)
 
         return poisoned
@@ -81,19 +98,29 @@ def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_
     run._chunk_fn = chunk_fn
     run.train()
     assert list(run.diverged) == [0] and run.diverged[0]["batch"] == 2 and run.diverged[0]["last_finite_batches"] == 2
-    assert finite_tree(run.state.critic_params) and finite_tree(run.state.policy_params)
+    not_finite = [f for f in LEARNER_FIELDS if not finite_tree(getattr(learner_of(run.state), f))]
+    assert not not_finite, f"seed 0 not frozen at its last finite state: {not_finite} not finite"
     rows = rows_of(tmp_path / "both" / "metrics.csv")
     assert sorted(int(r["batch"]) for r in rows if r["seed"] == "0") == [0, 1]
-    # The sibling: the same numbers as a run of seed 1 alone.
-    alone = Run.create(config.replace(seed=config.seed + 1), RunOptions(n_seeds=1, **opts), tmp_path / "alone")
-    alone.train()
+    # The sibling: the same numbers as a run without the divergence.  MAAC: a run of seed 1 alone (a program
+    # of its own).  The others: seed 1 of the same two seeds left unpoisoned, which reuses the compiled
+    # program (that a seed under vmap equals the seed alone is test_methods' check, for every method).
+    if method == "maac":
+        ref = Run.create(config.replace(seed=config.seed + 1), RunOptions(n_seeds=1, **opts), tmp_path / "ref")
+        ref_seed, ref_label = 0, str(config.seed + 1)
+    else:
+        ref = Run.create(config, RunOptions(n_seeds=2, **opts), tmp_path / "ref")
+        ref_seed, ref_label = 1, "1"
+    ref.train()
+    assert not ref.diverged
     sibling = [r for r in rows if r["seed"] == "1"]
-    solo = rows_of(tmp_path / "alone" / "metrics.csv")
+    solo = [r for r in rows_of(tmp_path / "ref" / "metrics.csv") if r["seed"] == ref_label]
     assert [int(r["batch"]) for r in sibling] == [int(r["batch"]) for r in solo] == list(range(config.n_batches))
     for a, b in zip(sibling, solo):
         np.testing.assert_allclose(float(a["mean_episode_return"]), float(b["mean_episode_return"]), rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], run.state)), jax.tree.leaves(alone.state)):
-        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64)[0], rtol=1e-5, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], run.state)), jax.tree.leaves(ref.state)):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64)[ref_seed], rtol=1e-5,
+                                   atol=1e-5)
     # Resuming from the checkpoint keeps seed 0 stopped.
     resumed = Run.resume(tmp_path / "both", dict(n_episodes=config.n_episodes + config.n_rollouts))
     assert list(resumed.diverged) == [0]
@@ -101,3 +128,25 @@ def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_
     rows = rows_of(tmp_path / "both" / "metrics.csv")
     assert sorted(int(r["batch"]) for r in rows if r["seed"] == "0") == [0, 1]
     assert max(int(r["batch"]) for r in rows if r["seed"] == "1") == config.n_batches
+
+
+@pytest.mark.parametrize("method", ["maac", "maddpg", "coma"])
+def test_learner_is_finite_reads_every_learner_field(method):
+    """One NaN in any floating-point leaf of any learner field (weights, targets, statistics, optimiser
+    states) makes the trainer's flag false."""
+    trainer = make_train(config_of(method))
+    # a TrainState of ones with the trainer's structure (no initialisation compiled)
+    state = jax.tree.map(lambda x: jnp.ones(x.shape, x.dtype), jax.eval_shape(trainer.init, jax.random.PRNGKey(0)))
+    is_finite = jax.jit(learner_is_finite)
+    assert bool(is_finite(state))
+    poisoned = []
+    for field in LEARNER_FIELDS:
+        leaves, tree = jax.tree.flatten(getattr(learner_of(state), field))
+        for n, leaf in enumerate(leaves):
+            if jnp.issubdtype(leaf.dtype, jnp.floating):
+                bad = list(leaves)
+                bad[n] = leaf.at[(0,) * leaf.ndim].set(jnp.nan)
+                flagged = not bool(is_finite(with_learner(state, **{field: jax.tree.unflatten(tree, bad)})))
+                assert flagged, f"a NaN in leaf {n} of {field} is not flagged"
+                poisoned.append(field)
+    assert {"policy_params", "critic_params", "policy_opt", "critic_opt"} <= set(poisoned)

@@ -1,9 +1,11 @@
 """Seeds sharded over local devices (four CPU devices in a subprocess) equal the unsharded run.
 
 ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` must be set before JAX
-starts, hence the subprocess.  It trains the same 4-seed run once on one
-device and once sharded over four (``RunOptions.devices``), interrupts and
-resumes the sharded one, and prints what the test asserts.
+starts, hence the subprocess.  It trains a 4-seed run sharded over four
+devices (``RunOptions.devices``) and, for MAAC, the same run once on one
+device (MADDPG and COMA are compared with their pinned one-device records
+instead), interrupts and resumes the sharded one, and prints what the test
+asserts.
 """
 from __future__ import annotations
 
@@ -13,30 +15,47 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from maac_jax.runner import RunOptions
+from pinned_runs import DATA, read_rows
 
 SCRIPT = r"""
 import json, sys
 import jax, numpy as np
 sys.path.insert(0, sys.argv[2])
 from test_checkpoint import interrupt_after
-from test_methods import tiny_config
+from pinned_runs import read_rows
+from test_sharding import config_of, learner_of
 from maac_jax.runner import Run, RunOptions
 
 out = {"devices": len(jax.devices())}
-config = tiny_config("maac")
+method, reference = sys.argv[3], sys.argv[4]
+config = config_of(method)
 opts = dict(n_seeds=4, chunk_batches=2, checkpoint_every=2, progress=False, plot=False)
 runs = {}
-for d in (1, 4):
+for d in ((1, 4) if reference == "one_device" else (4,)):
     run = Run.create(config, RunOptions(devices=d, **opts), f"{sys.argv[1]}/d{d}")
     run.train()
     runs[d] = run
-leaf = jax.tree.leaves(runs[4].state.critic_params)[0]
+leaf = jax.tree.leaves(learner_of(runs[4].state).critic_params)[0]
 out["sharding"] = [str(leaf.sharding.spec), len(leaf.sharding.device_set)]
-out["max_diff"] = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
-                      for a, b in zip(jax.tree.leaves(runs[1].state), jax.tree.leaves(runs[4].state)))
+out["rows"] = read_rows(f"{sys.argv[1]}/d4/metrics.csv")
+if reference == "one_device":
+    # Every leaf but the buffer's reward sums, which are Kahan pairs (sum s, compensation c, the total s - c):
+    # a different rounding moves s and c by about one ulp of s each, so the pair is compared as its total,
+    # relative to its size.
+    KAHAN = ("s1", "s1_c", "s2", "s2_c")
+    def leaves_but_sums(state):
+        return jax.tree.leaves(state.replace(buffer=state.buffer.replace(stats=state.buffer.stats.replace(
+            **{n: np.zeros(0) for n in KAHAN}))))
+    out["max_diff"] = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)), initial=0.0))
+                          for a, b in zip(leaves_but_sums(runs[1].state), leaves_but_sums(runs[4].state)))
+    total = lambda st, n: np.asarray(getattr(st, n), np.float64) - np.asarray(getattr(st, n + "_c"), np.float64)
+    sa, sb = runs[1].state.buffer.stats, runs[4].state.buffer.stats
+    out["sums_rel_diff"] = max(float(np.max(np.abs(total(sa, n) - total(sb, n)) / (1 + np.abs(total(sa, n)))))
+                               for n in ("s1", "s2"))
 # Interrupted after the first chunk (its checkpoint), resumed: bit-identical to the uninterrupted sharded run.
 part = Run.create(config, RunOptions(devices=4, **opts), f"{sys.argv[1]}/part")
 interrupt_after(part, 1)
@@ -59,18 +78,43 @@ print("RESULT " + json.dumps(out))
 """
 
 
-def test_seeds_sharded_over_four_devices_equal_one_device_and_resume_exactly(tmp_path):
+# The one place these tests build configs and read the learner's fields of a TrainState.
+def config_of(method):
+    from test_methods import tiny_config
+
+    return tiny_config(method)
+
+
+def learner_of(state):
+    return state
+
+
+# One method of each kind (SAC family, MADDPG family, on-policy).  MAAC: against the same seeds trained on one
+# device (two programs).  MADDPG and COMA: seeds 0 and 1 against their pinned one-device records
+# (tests/data/pinned: the same config and seeds, trained unsharded), which saves compiling a second program.
+@pytest.mark.parametrize("method,reference", [("maac", "one_device"), ("maddpg", "pinned"), ("coma", "pinned")])
+def test_seeds_sharded_over_four_devices_equal_one_device_and_resume_exactly(tmp_path, method, reference):
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     tests = Path(__file__).parent
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), str(tests)], env=env,
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), str(tests), method, reference], env=env,
                           cwd=tests.parent, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (line,) = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
     out = json.loads(line[len("RESULT "):])
     assert out["devices"] == 4
     assert out["sharding"] == ["P('seeds',)", 4]
-    assert out["max_diff"] < 1e-5  # the same numbers as the vmapped program on one device
+    if reference == "one_device":
+        assert out["max_diff"] < 1e-5, out["max_diff"]  # the same numbers as the vmapped program on one device
+        assert out["sums_rel_diff"] < 1e-6, out["sums_rel_diff"]
+    else:  # every metric of every batch of seeds 0 and 1 (losses, gradient norms, entropies, returns)
+        recorded = read_rows(DATA / f"{method}.csv")
+        got = [r for r in out["rows"] if r["seed"] in {r["seed"] for r in recorded}]
+        assert [(r["seed"], r["batch"]) for r in got] == [(r["seed"], r["batch"]) for r in recorded]
+        for g, w in zip(got, recorded):
+            assert list(g) == list(w)
+            np.testing.assert_allclose([float(v) for v in g.values()], [float(v) for v in w.values()],
+                                       rtol=1e-5, atol=1e-6, err_msg=f"seed {g['seed']} batch {g['batch']}: {list(g)}")
     assert out["resumed_from"] == 2 and out["resume_equal"] and out["csv_equal"]
     assert "seeds (6) must be a multiple of the devices they are sharded over (4)" in out["error"]
 
