@@ -7,6 +7,7 @@ import json
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -176,7 +177,7 @@ def test_resume_without_saved_buffer_refills_it(tmp_path, monkeypatch):
     start = 3 * CFG.episode_length  # the first environment step after the resume point
     assert resumed.buffer_start == start
     assert not np.any(np.asarray(resumed.state.buffer.obs))  # a fresh, empty buffer
-    resumed_state = resumed.state
+    resumed_state = jax.tree.map(jnp.copy, resumed.state)  # train() donates the state's buffer to its chunks
     resumed.train()
     assert resumed.batches_done == 9
 
