@@ -105,7 +105,8 @@ def effective_param_counts(config, env) -> dict[str, int]:
     """Trainable parameters per network without those that never train: the weights that start at zero
     and that an update iteration on random transitions leaves at zero (the ones reading padded
     observation entries, whose inputs and so gradients are always zero; see ``docs/methods.md``)."""
-    config = config.replace(batch_size=min(config.batch_size, 64))  # which weights move does not depend on it
+    if "batch_size" not in config.method.ignored_shared:  # which weights move does not depend on it
+        config = config.replace(batch_size=min(config.batch_size, 64))
     learner = get_method(config.method.name).build(config, env)
     state = learner.init(jax.random.PRNGKey(0), jax.random.PRNGKey(1))
     data = _RandomData(env, config.n_rollouts, jax.random.PRNGKey(2))
