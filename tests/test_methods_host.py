@@ -58,19 +58,22 @@ def test_a_run_folder_from_before_the_per_method_configs_is_refused_with_one_lin
 
 def test_effective_parameter_counts_leave_out_the_weights_of_padded_observations():
     """Rover-Tower with 2 pairs: rovers see 11 entries, towers 6, padded to 11.  The padded 5 entries of the
-    2 towers feed MAAC's policy ``fc1`` and its critic's two encoders (``hidden`` units each): those
+    2 towers feed the policies' ``fc1`` and MAAC's critic's two encoders (``hidden`` units each): those
     weights start at zero and never train; everything else does (MAAC (Uniform)'s unused key and
-    selector weights too: the attention regulariser moves them)."""
+    selector weights too: the attention regulariser moves them).  COMA (on-policy, its batch size fixed)
+    through the same function."""
     from maac_jax import default_config
     from maac_jax.environment import make_env
     from maac_jax.methods.sizing import effective_param_counts, param_counts
 
     hidden = 16
-    for method in ("maac", "maac_uniform"):
-        config = default_config("rover_tower", method=method, env_kwargs={"n_pairs": 2, "n_landmarks": 3},
-                                pol_hidden_dim=hidden, critic_hidden_dim=hidden, attend_heads=2, batch_size=64)
+    # COMA's shared critic reads every agent's padded observation once: 2 x 5 padded rows of its fc1.
+    for method, padded_critic_rows in (("maac", 2 * 2 * 5), ("maac_uniform", 2 * 2 * 5), ("coma", 2 * 5)):
+        sizes = dict(pol_hidden_dim=hidden, critic_hidden_dim=hidden)
+        sizes.update(dict(attend_heads=2, batch_size=64) if method != "coma" else {})
+        config = default_config("rover_tower", method=method, env_kwargs={"n_pairs": 2, "n_landmarks": 3}, **sizes)
         env = make_env(config)
         assert tuple(env.obs_dims) == (11, 11, 6, 6)
         total, effective = param_counts(config, env), effective_param_counts(config, env)
-        assert total["policy"] - effective["policy"] == 2 * 5 * hidden
-        assert total["critic"] - effective["critic"] == 2 * 2 * 5 * hidden
+        assert total["policy"] - effective["policy"] == 2 * 5 * hidden, method
+        assert total["critic"] - effective["critic"] == padded_critic_rows * hidden, method
