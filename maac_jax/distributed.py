@@ -44,6 +44,8 @@ import os
 from pathlib import Path
 
 import jax
+from jax._src import distributed as runtime  # the runtime's state: JAX has no public API for it
+from jax._src import xla_bridge
 
 from maac_jax.metrics import write_summary
 
@@ -139,17 +141,14 @@ def release() -> None:
     too: the devices this process then creates are its own, as in a
     one-process run.
     """
-    from jax._src import distributed as state
-    from jax._src import xla_bridge
-
-    if state.global_state.client is None:
+    if runtime.global_state.client is None:
         return
     if xla_bridge.backends_are_initialized():
         raise RuntimeError("distributed.release() after a JAX device was created: that device belongs to the "
                            "multi-process runtime (a bug in the caller: agree and share before touching devices)")
 
     jax.distributed.shutdown()
-    state.global_state.process_id, state.global_state.num_processes = 0, 1
+    runtime.global_state.process_id, runtime.global_state.num_processes = 0, 1
 
 
 def agree(processes: Processes, what: dict, timeout_s: float = SHARE_TIMEOUT_S) -> None:
@@ -177,9 +176,7 @@ def agree(processes: Processes, what: dict, timeout_s: float = SHARE_TIMEOUT_S) 
 
 def _client():
     # The distributed runtime's client (its key-value store and barriers); orbax reaches it the same way.
-    from jax._src import distributed
-
-    return distributed.global_state.client
+    return runtime.global_state.client
 
 
 def barrier(name: str, timeout_s: float = SHARE_TIMEOUT_S) -> None:
