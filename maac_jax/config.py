@@ -126,10 +126,6 @@ class MethodConfig:
         return tuple(f.name for f in dataclasses.fields(cls))
 
 
-# The shared fields every method reads (the others may be in a method's ``ignored_shared``).
-COMMON_FIELDS = ("env", "env_kwargs", "n_rollouts", "episode_length", "seed")
-
-
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """What the shared trainer reads, and the method's own config.

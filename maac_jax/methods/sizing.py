@@ -83,7 +83,7 @@ class _RandomData:
 
     def __init__(self, env, n_rollouts: int, key):
         self.env, self.n_rollouts, self.key = env, n_rollouts, key
-        self.step_index = env.default_params.max_steps - 1 if hasattr(env.default_params, "max_steps") else 0
+        self.step_index = 0  # an on-policy method's schedule reads it; which weights move does not depend on it
 
     def _batch(self, lead: tuple) -> Batch:
         env = self.env
