@@ -204,10 +204,51 @@ class TimeLimit:
 
     def reset(self, key: jax.Array, params: WorldParams | None = None):
         obs, state = self.env.reset(key, params)
-        return obs, TimeLimitState(env_state=state, episode_return=jnp.zeros(self.env.n_agents, obs.dtype))
+        avail = self.env.avail_actions(state) if getattr(self.env, "has_avail_actions", False) else None
+        return obs, TimeLimitState(env_state=state, episode_return=jnp.zeros(self.env.n_agents, obs.dtype),
+                                   avail=avail)
 
     def step(self, key: jax.Array, state: "TimeLimitState", actions: jax.Array, params: WorldParams | None = None):
+        if not hasattr(self.env, "_step_impl"):  # any environment of the protocol (envs_jax/protocol.py)
+            return self._generic_step(key, state, actions, self.default_params if params is None else params)
         return vectorised(self._step_impl, self._step_batched)(key, state, actions, self.env._params(params))
+
+    def _generic_step(self, key, state, actions, params):
+        """One step of an environment without the particle scenarios' batch-last implementation.
+
+        The episode ends at a terminal step (``done``, when the environment
+        declares ``ends_early``) or at the time limit; either way the
+        environment is reset from the second half of the key, as JaxMARL's
+        auto-resetting ``step`` does (so the two agree key for key).  Under
+        ``vmap`` the reset is computed for every environment and selected,
+        as JaxMARL does too.
+        """
+        env = self.env
+        key_step, key_reset = jax.random.split(key)
+        next_obs, env_state, reward, done, info = env.step(key_step, state.env_state, actions, params)
+        episode_return = state.episode_return + reward
+        time_up = env_state.t >= params.max_steps
+        terminal = jnp.any(done) if getattr(env, "ends_early", False) else jnp.zeros((), bool)
+        ended = time_up | terminal
+        reset_obs, reset_state = env.reset(key_reset, params)
+
+        def pick(r, s):
+            return jnp.where(ended, r, s)
+
+        obs = pick(reset_obs, next_obs)
+        new_env_state = jax.tree.map(pick, reset_state, env_state)
+        info = dict(info)
+        info.update(next_obs=next_obs, truncated=time_up & ~terminal, terminal=terminal, ended=ended,
+                    episode_return=episode_return, episode_length=env_state.t)
+        avail = None
+        if getattr(env, "has_avail_actions", False):
+            next_avail = env.avail_actions(env_state)
+            info["next_avail"] = next_avail
+            avail = pick(env.avail_actions(reset_state), next_avail)
+        new_state = TimeLimitState(env_state=new_env_state,
+                                   episode_return=jnp.where(ended, 0.0, episode_return).astype(reward.dtype),
+                                   avail=avail)
+        return obs, new_state, reward, done, info
 
     def _step_impl(self, key, state, actions, params, nb):
         """One environment (``nb = 0``); see :meth:`_step_batched` for the vmap rule."""
@@ -269,7 +310,11 @@ class TimeLimitState:
     Attributes:
       env_state: the wrapped scenario's state.
       episode_return: ``[n_agents]`` return accumulated in the running episode.
+      avail: ``[n_agents, max(n_actions)]`` bool, the actions available on the
+        observation the policies act on next, for an environment with
+        ``has_avail_actions``; ``None`` otherwise (no leaf).
     """
 
     env_state: Any
     episode_return: jax.Array
+    avail: Any = None
