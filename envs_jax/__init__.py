@@ -46,8 +46,21 @@ def make(name: str, **params):
         raise ValueError(f"bad parameters for environment {key!r}: {e}") from None
 
 
+def register(name: str, factory) -> None:
+    """Makes ``make(name, **kwargs)`` build ``factory(**kwargs)``: an environment of the protocol
+    (:mod:`envs_jax.protocol`) that the trainer and every method can then train on by name."""
+    if name in _REGISTRY or name in _ALIASES or name.startswith("jaxmarl:"):
+        raise ValueError(f"environment name {name!r} is taken")
+    _REGISTRY[name] = factory
+
+
+def is_known(name: str) -> bool:
+    """Whether ``make`` knows ``name`` (a scenario, an alias, a registered environment or ``jaxmarl:NAME``)."""
+    return name in _REGISTRY or name in _ALIASES or (name.startswith("jaxmarl:") and len(name) > len("jaxmarl:"))
+
+
 __all__ = [
-    "make", "ENV_NAMES", "TimeLimit", "TimeLimitState", "WorldParams",
+    "make", "register", "is_known", "ENV_NAMES", "TimeLimit", "TimeLimitState", "WorldParams",
     "CooperativeTreasureCollection", "CTCState", "RoverTower", "RoverTowerState",
     "CooperativeNavigation", "CoopNavState",
 ]

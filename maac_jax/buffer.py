@@ -54,12 +54,24 @@ class Batch(NamedTuple):
       action: ``[B, A]`` int.
       reward: ``[B, A]`` (already standardised when the config says so).
       next_obs: ``[B, A, D]``.
+      terminal: ``[B]`` float, 1 where the episode ended in a terminal state at
+        this step (no bootstrap); ``None`` for an environment that never ends
+        early.
+      avail / next_avail: ``[B, A, U]`` bool, the actions available on ``obs``
+        and on ``next_obs``; ``None`` for an environment without availability.
+      ended: ``[B]`` float, 1 where the episode ended at this step, terminal or
+        by the time limit (with ``terminal``; what an on-policy return that
+        must not run across episodes reads).
     """
 
     obs: jax.Array
     action: jax.Array
     reward: jax.Array
     next_obs: jax.Array
+    terminal: jax.Array | None = None
+    avail: jax.Array | None = None
+    next_avail: jax.Array | None = None
+    ended: jax.Array | None = None
 
 
 OBS_DTYPES = ("float32", "bfloat16", "float16")
@@ -86,15 +98,27 @@ class BufferState:
       action: ``[S + 1, R, A]`` int8 actions.
       reward: ``[S + 1, R, A]`` raw rewards.
       final_obs: ``[E, R, A, D]`` true next observation of each episode's
-        last step, by episode number modulo ``E``.
+        last step, by episode number modulo ``E`` (``None`` with ``next_obs``).
       stats: running reward sums over the valid window.
+      next_obs: ``[S + 1, R, A, D]`` the true next observation of every step,
+        for an environment that ends early (episodes of any length); else
+        ``None``.
+      terminal / ended: ``[S + 1, R]`` bool, a terminal end, any end (terminal
+        or time limit) at the step (with ``next_obs``).
+      avail / next_avail: ``[S + 1, R, A, U]`` bool, available actions on the
+        observation and on the next one (environments with availability).
     """
 
     obs: jax.Array
     action: jax.Array
     reward: jax.Array
-    final_obs: jax.Array
+    final_obs: jax.Array | None
     stats: RewardStats
+    next_obs: jax.Array | None = None
+    terminal: jax.Array | None = None
+    avail: jax.Array | None = None
+    next_avail: jax.Array | None = None
+    ended: jax.Array | None = None
 
 
 def _kahan_add(s, c, x):
@@ -114,10 +138,16 @@ class ReplayBuffer:
       obs_dtype: storage dtype of the observations (one of
         :data:`OBS_DTYPES`); sampled observations stored in two bytes come
         back as float32, wider ones as stored.
+      ends_early: episodes may end before ``T`` (terminal steps), so rollouts
+        reset at any step: every step stores its true next observation and a
+        terminal flag (the reference's two-array layout) instead of the
+        final-observation ring.
+      n_avail: ``U`` when the environment reports available actions (each
+        step stores the masks of its observation and of the next), else 0.
     """
 
     def __init__(self, capacity_steps: int, n_rollouts: int, n_agents: int, obs_dim: int, episode_length: int,
-                 obs_dtype: str = "float32"):
+                 obs_dtype: str = "float32", ends_early: bool = False, n_avail: int = 0):
         if capacity_steps < 2:
             raise ValueError(f"capacity_steps must be >= 2, got {capacity_steps}")
         if str(obs_dtype) not in OBS_DTYPES:
@@ -129,7 +159,9 @@ class ReplayBuffer:
         self.n_agents = int(n_agents)
         self.obs_dim = int(obs_dim)
         self.episode_length = int(episode_length)
-        self.n_final = self.steps // self.episode_length + 2
+        self.ends_early = bool(ends_early)
+        self.n_avail = int(n_avail)
+        self.n_final = 0 if self.ends_early else self.steps // self.episode_length + 2
 
     @property
     def capacity(self) -> int:
@@ -140,6 +172,9 @@ class ReplayBuffer:
         r, a, d = self.n_rollouts, self.n_agents, self.obs_dim
         w = self.obs_dtype.itemsize
         per_slot = r * a * (w * d + 4 + 1)
+        if self.ends_early:
+            per_slot += r * a * w * d + 2 * r
+        per_slot += 2 * r * a * self.n_avail
         return self.slots * per_slot + self.n_final * r * a * d * w
 
     def bytes_per_transition(self) -> float:
@@ -148,8 +183,7 @@ class ReplayBuffer:
     def max_capacity_steps(self, nbytes: float) -> int:
         """The largest ``capacity_steps`` whose buffer takes at most ``nbytes`` (0 if not even 2 steps fit)."""
         def size(steps):
-            return ReplayBuffer(steps, self.n_rollouts, self.n_agents, self.obs_dim, self.episode_length,
-                                self.obs_dtype.name).nbytes()
+            return self.resized(steps).nbytes()
 
         if size(2) > nbytes:
             return 0
@@ -161,17 +195,28 @@ class ReplayBuffer:
             lo, hi = (mid, hi) if size(mid) <= nbytes else (lo, mid)
         return lo
 
+    def resized(self, capacity_steps: int, obs_dtype: str | None = None) -> "ReplayBuffer":
+        """The same layout with another capacity (and observation dtype)."""
+        return ReplayBuffer(capacity_steps, self.n_rollouts, self.n_agents, self.obs_dim, self.episode_length,
+                            obs_dtype or self.obs_dtype.name, self.ends_early, self.n_avail)
+
     def init(self, dtype=None) -> BufferState:
         """Empty contents; observations in ``dtype`` (default: the buffer's ``obs_dtype``)."""
         dtype = self.obs_dtype if dtype is None else dtype
         m, r, a, d = self.slots, self.n_rollouts, self.n_agents, self.obs_dim
         zeros_a = jnp.zeros((a,), jnp.float32)
+        early, u = self.ends_early, self.n_avail
         return BufferState(
             obs=jnp.zeros((m, r, a, d), dtype),
             action=jnp.zeros((m, r, a), jnp.int8),
             reward=jnp.zeros((m, r, a), jnp.float32),
-            final_obs=jnp.zeros((self.n_final, r, a, d), dtype),
+            final_obs=None if early else jnp.zeros((self.n_final, r, a, d), dtype),
             stats=RewardStats(shift=zeros_a, s1=zeros_a, s1_c=zeros_a, s2=zeros_a, s2_c=zeros_a),
+            next_obs=jnp.zeros((m, r, a, d), dtype) if early else None,
+            terminal=jnp.zeros((m, r), bool) if early else None,
+            avail=jnp.zeros((m, r, a, u), bool) if u else None,
+            next_avail=jnp.zeros((m, r, a, u), bool) if u else None,
+            ended=jnp.zeros((m, r), bool) if early else None,
         )
 
     def size(self, t, start=0) -> jax.Array:
@@ -183,11 +228,18 @@ class ReplayBuffer:
         """
         return jnp.minimum(t + 1 - start, self.steps) * self.n_rollouts
 
-    def add(self, state: BufferState, t, obs, action, reward, next_obs, start=0) -> BufferState:
+    def add(self, state: BufferState, t, obs, action, reward, next_obs, start=0, terminal=None, avail=None,
+            next_avail=None, ended=None) -> BufferState:
         """Adds step ``t``: ``obs``/``next_obs [R, A, D]``, ``action``/``reward [R, A]``.
 
         ``next_obs`` must be the true next observation (not the reset one).
+        ``terminal``/``ended [R]`` (an early-ending layout) and ``avail``/``next_avail
+        [R, A, U]`` (a layout with availability) are required exactly when
+        the layout stores them.
         """
+        if self.ends_early != (terminal is not None) or self.ends_early != (ended is not None) \
+                or bool(self.n_avail) != (avail is not None):
+            raise ValueError("ReplayBuffer.add: terminal flags go with ends_early, avail masks with n_avail")
         t = jnp.asarray(t, jnp.int32)
         slot = t % self.slots
         nxt = (t + 1) % self.slots
@@ -208,6 +260,15 @@ class ReplayBuffer:
         def put(buf, x, i):
             return jax.lax.dynamic_update_index_in_dim(buf, x.astype(buf.dtype), i, axis=0)
 
+        stats = RewardStats(shift=shift, s1=s1, s1_c=s1_c, s2=s2, s2_c=s2_c)
+        extras = {}
+        if self.n_avail:
+            extras.update(avail=put(state.avail, avail, slot), next_avail=put(state.next_avail, next_avail, slot))
+        if self.ends_early:
+            return BufferState(obs=put(state.obs, obs, slot), action=put(state.action, action, slot),
+                               reward=put(state.reward, reward, slot), final_obs=None, stats=stats,
+                               next_obs=put(state.next_obs, next_obs, slot), terminal=put(state.terminal, terminal, slot),
+                               ended=put(state.ended, ended, slot), **extras)
         obs_buf = put(state.obs, obs, slot)
         obs_buf = put(obs_buf, next_obs, nxt)  # overwritten by step t + 1's obs, equal unless an episode ended
         last = (t % self.episode_length) == self.episode_length - 1
@@ -219,8 +280,19 @@ class ReplayBuffer:
             action=put(state.action, action, slot),
             reward=put(state.reward, reward, slot),
             final_obs=final,
-            stats=RewardStats(shift=shift, s1=s1, s1_c=s1_c, s2=s2, s2_c=s2_c),
+            stats=stats,
+            **extras,
         )
+
+    def _extras(self, state: BufferState, index):
+        """The optional fields of a :class:`Batch` at ``index`` (a tuple of slot/row index arrays)."""
+        out = {}
+        if self.ends_early:
+            out["terminal"] = state.terminal[index].astype(jnp.float32)
+            out["ended"] = state.ended[index].astype(jnp.float32)
+        if self.n_avail:
+            out.update(avail=state.avail[index], next_avail=state.next_avail[index])
+        return out
 
     def reward_mean_std(self, state: BufferState, t, start=0) -> tuple[jax.Array, jax.Array]:
         """Per-agent mean and population std of all rewards held after step ``t``."""
@@ -243,15 +315,20 @@ class ReplayBuffer:
         step = t - age
         slot = step % self.slots
         obs = _widened(state.obs[slot, row])
-        nxt_slot = (step + 1) % self.slots
-        last = (step % self.episode_length) == self.episode_length - 1
-        episode = (step // self.episode_length) % self.n_final
-        next_obs = _widened(jnp.where(last[:, None, None], state.final_obs[episode, row], state.obs[nxt_slot, row]))
+        if self.ends_early:
+            next_obs = _widened(state.next_obs[slot, row])
+        else:
+            nxt_slot = (step + 1) % self.slots
+            last = (step % self.episode_length) == self.episode_length - 1
+            episode = (step // self.episode_length) % self.n_final
+            next_obs = _widened(jnp.where(last[:, None, None], state.final_obs[episode, row],
+                                          state.obs[nxt_slot, row]))
         reward = state.reward[slot, row]
         if normalize:
             mean, std = self.reward_mean_std(state, t, start)
             reward = (reward - mean) / jnp.where(std > 0, std, 1.0)
-        return Batch(obs=obs, action=state.action[slot, row].astype(jnp.int32), reward=reward, next_obs=next_obs)
+        return Batch(obs=obs, action=state.action[slot, row].astype(jnp.int32), reward=reward, next_obs=next_obs,
+                     **self._extras(state, (slot, row)))
 
 
     def last_steps(self, state: BufferState, t, n: int):
@@ -265,12 +342,15 @@ class ReplayBuffer:
         t = jnp.asarray(t, jnp.int32)
         step = t - n + 1 + jnp.arange(n, dtype=jnp.int32)
         slot = step % self.slots
-        nxt_slot = (step + 1) % self.slots
-        last = (step % self.episode_length) == self.episode_length - 1
-        episode = (step // self.episode_length) % self.n_final
-        next_obs = _widened(jnp.where(last[:, None, None, None], state.final_obs[episode], state.obs[nxt_slot]))
+        if self.ends_early:
+            next_obs = _widened(state.next_obs[slot])
+        else:
+            nxt_slot = (step + 1) % self.slots
+            last = (step % self.episode_length) == self.episode_length - 1
+            episode = (step // self.episode_length) % self.n_final
+            next_obs = _widened(jnp.where(last[:, None, None, None], state.final_obs[episode], state.obs[nxt_slot]))
         return Batch(obs=_widened(state.obs[slot]), action=state.action[slot].astype(jnp.int32),
-                     reward=state.reward[slot], next_obs=next_obs)
+                     reward=state.reward[slot], next_obs=next_obs, **self._extras(state, (slot,)))
 
 
 def _widened(obs: jax.Array) -> jax.Array:
@@ -334,7 +414,7 @@ def check_buffer_fits(buffer: ReplayBuffer, n_seeds: int = 1, free: int | None =
     advice += f"; {buffer.bytes_per_transition():,.0f} bytes per transition ({buffer.n_agents} agents x " \
               f"{buffer.obs_dim} observation values in {buffer.obs_dtype.name})"
     if buffer.obs_dtype.itemsize == 4:
-        half = ReplayBuffer(buffer.steps, r, buffer.n_agents, buffer.obs_dim, buffer.episode_length, "bfloat16")
+        half = buffer.resized(buffer.steps, "bfloat16")
         fits = half.nbytes() * n_seeds <= FIT_FRACTION * free
         half_steps = half.max_capacity_steps(FIT_FRACTION * free / n_seeds)
         advice += f", or use --buffer-dtype bfloat16 ({half.nbytes() * n_seeds / 2**30:.2f} GiB" \

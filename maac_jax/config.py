@@ -20,7 +20,10 @@ import json
 import typing
 from typing import Any, ClassVar
 
+import envs_jax
+
 ENVS = ("ctc", "rover_tower", "coop_nav")
+JAXMARL_PREFIX = "jaxmarl:"  # env "jaxmarl:NAME": JaxMARL's environment NAME (envs_jax.jaxmarl)
 BUFFER_DTYPES = ("float32", "bfloat16", "float16")  # maac_jax.buffer.OBS_DTYPES
 
 # Per-environment defaults of the paper's experiments.
@@ -132,9 +135,12 @@ class TrainConfig:
 
     Attributes:
       method: the method's config (a :class:`MethodConfig`; its ``name`` is the method).
-      env: environment name (``ctc``, ``rover_tower``, ``coop_nav``).
+      env: environment name (``ctc``, ``rover_tower``, ``coop_nav``, or
+        ``jaxmarl:NAME`` for a JaxMARL environment, e.g.
+        ``jaxmarl:MPE_simple_spread_v3``).
       env_kwargs: sizes passed to ``envs_jax.make`` as a tuple of
-        ``(name, value)`` pairs, e.g. ``(("n_agents", 12),)``.
+        ``(name, value)`` pairs, e.g. ``(("n_agents", 12),)`` (a JaxMARL
+        environment's constructor keywords; SMAX's ``scenario`` a map name).
       n_rollouts: parallel environments (the reference's ``n_rollout_threads``).
       episode_length: steps per episode (the time limit).
       buffer_size: replay capacity in transitions (rounded down to a multiple
@@ -166,8 +172,9 @@ class TrainConfig:
     def __post_init__(self):
         if not isinstance(self.method, MethodConfig):
             raise ValueError(f"method must be a method's config (a MethodConfig), got {self.method!r}")
-        if self.env not in ENVS:
-            raise ValueError(f"env: unknown environment {self.env!r}; valid: {', '.join(ENVS)}")
+        if not isinstance(self.env, str) or not envs_jax.is_known(self.env):
+            raise ValueError(f"env: unknown environment {self.env!r}; valid: {', '.join(ENVS)}, "
+                             f"{JAXMARL_PREFIX}NAME for a JaxMARL environment, or a name given to envs_jax.register")
         kwargs = self.env_kwargs
         if isinstance(kwargs, dict):
             object.__setattr__(self, "env_kwargs", tuple(sorted(kwargs.items())))

@@ -1,12 +1,25 @@
-"""The environment a config names, with its time limit."""
+"""The environment a config names, checked against the protocol, with its time limit."""
 from __future__ import annotations
 
 import envs_jax
+from envs_jax.protocol import check_env
+from maac_jax.config import JAXMARL_PREFIX
+
+
+def build_env(name: str, env_kwargs: dict, episode_length: int):
+    """The bare environment ``name`` (an ``envs_jax`` scenario or ``jaxmarl:NAME``) with its keyword arguments.
+
+    A JaxMARL environment is built with the run's episode length as its own
+    time limit (``max_steps``; ``None``: its own), so its ends and the trainer's agree.
+    """
+    if name.startswith(JAXMARL_PREFIX) and episode_length is not None:
+        return envs_jax.make(name, max_steps=episode_length, **env_kwargs)
+    return envs_jax.make(name, **env_kwargs)
 
 
 def make_env(config) -> envs_jax.TimeLimit:
-    """``config.env`` built with ``config.env_kwargs``, wrapped in the time limit (a ``TrainConfig``)."""
-    env = envs_jax.make(config.env, **config.env_params)
-    if len(set(env.n_actions)) != 1:  # pragma: no cover - all our envs have 5 actions
-        raise ValueError("all agents must have the same number of actions")
+    """``config.env`` built with ``config.env_kwargs``, checked against the environment protocol
+    (:mod:`envs_jax.protocol`) and wrapped in the time limit (a ``TrainConfig``)."""
+    env = build_env(config.env, config.env_params, config.episode_length)
+    check_env(env, f"environment {config.env!r}")
     return envs_jax.TimeLimit(env)

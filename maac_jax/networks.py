@@ -11,7 +11,7 @@ exactly as a network built on its own size.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
@@ -144,3 +144,57 @@ class Policies(nn.Module):
         x = leaky_relu(StackedDense(self.hidden_dim, fan_in=self.obs_dims, in_dims=self.obs_dims, name="fc1")(x))
         x = leaky_relu(StackedDense(self.hidden_dim, name="fc2")(x))
         return jnp.swapaxes(StackedDense(self.n_actions, name="fc3")(x), 0, 1)
+
+
+# ---------------------------------------------------------------- action masks
+MASKED_LOGIT = -1e10  # an unavailable action's logit: softmax gives it exactly 0, log-softmax stays finite
+
+
+class ActionMasks(NamedTuple):
+    """Which actions each agent may take: static counts and the environment's availability.
+
+    Attributes:
+      counts: ``[A, U]`` bool, each agent's first ``n_actions[i]`` of ``U = max(n_actions)``
+        actions, or ``None`` when every agent has ``U`` (nothing to mask).
+      dynamic: the environment reports available actions per state (``avail [..., A, U]``).
+    """
+
+    counts: Any
+    dynamic: bool
+
+    @property
+    def any(self) -> bool:
+        return self.counts is not None or self.dynamic
+
+    def of(self, avail=None):
+        """The mask ``[..., A, U]`` (or ``[A, U]``) for ``avail`` (``None``: the counts alone); ``None``: no mask."""
+        if avail is None:
+            if self.dynamic:
+                raise ValueError("this environment reports available actions: pass avail")
+            return None if self.counts is None else jnp.asarray(self.counts)
+        avail = jnp.asarray(avail, bool)
+        return avail if self.counts is None else avail & jnp.asarray(self.counts)
+
+
+def action_masks(env) -> ActionMasks:
+    """The :class:`ActionMasks` of a protocol environment (``n_actions``, ``has_avail_actions``)."""
+    n_actions = np.asarray(env.n_actions)
+    counts = None
+    if np.any(n_actions != n_actions.max()):
+        counts = np.arange(n_actions.max())[None, :] < n_actions[:, None]
+    return ActionMasks(counts=counts, dynamic=bool(getattr(env, "has_avail_actions", False)))
+
+
+def masked(logits, mask):
+    """``logits [..., U]`` with the actions outside ``mask`` (broadcastable bool) at :data:`MASKED_LOGIT`."""
+    return logits if mask is None else jnp.where(mask, logits, MASKED_LOGIT)
+
+
+def logit_square_mean(logits, counts, axis):
+    """``mean(logits ** 2)`` over ``axis`` (which includes the action axis, the last), each agent over
+    its own actions only when ``counts`` (``[A, U]``, agent axis second to last) is given."""
+    if counts is None:
+        return jnp.mean(jnp.square(logits), axis=axis)
+    c = jnp.asarray(counts, logits.dtype)
+    c = jnp.broadcast_to(c, logits.shape)
+    return jnp.sum(jnp.square(logits) * c, axis=axis) / jnp.sum(c, axis=axis)

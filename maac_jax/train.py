@@ -70,11 +70,14 @@ class TrainState:
 class Trainer(NamedTuple):
     """The pure functions of one run (see the module docstring).
 
-    ``metric_names`` / ``metric_shapes``: the per-batch update metrics (each
-    a mean over the batch's update iterations, NaN when it had none) besides
+    ``metric_names`` / ``metric_shapes``: the per-batch metrics besides
     ``episode_return [A]``, ``n_updates``, ``updates_in_batch`` and
     ``finite`` (the learner's weights and optimiser states, and the batch's
-    update metrics, are all finite).
+    update metrics, are all finite): first the episode metrics of an
+    environment that ends early (:data:`EPISODE_METRICS`: episodes ended in
+    the batch, their mean length, and the win rate where the environment
+    reports wins), then the method's update metrics (each a mean over the
+    batch's update iterations, NaN when it had none).
     """
 
     config: TrainConfig
@@ -90,6 +93,25 @@ class Trainer(NamedTuple):
     metric_shapes: dict
 
 
+EPISODE_METRICS = ("episodes_ended", "episode_length", "win_rate")
+# What a learner must declare in ``Learner.handles`` to run on an environment with ...
+NEEDS = dict(early_ends="episodes that end early (terminal steps)",
+             action_counts="agents with different numbers of actions",
+             avail_actions="available-action masks")
+
+
+def environment_needs(env) -> dict[str, str]:
+    """The :data:`NEEDS` a protocol environment makes of a method."""
+    needs = {}
+    if getattr(env, "ends_early", False):
+        needs["early_ends"] = NEEDS["early_ends"]
+    if len(set(env.n_actions)) > 1:
+        needs["action_counts"] = NEEDS["action_counts"]
+    if getattr(env, "has_avail_actions", False):
+        needs["avail_actions"] = NEEDS["avail_actions"]
+    return needs
+
+
 def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True) -> Trainer:
     """Builds the pure training functions for ``config`` (see module docstring).
 
@@ -102,11 +124,20 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True)
     if n_agents < 2:
         raise ValueError(f"the multi-agent methods need at least 2 agents, the environment has {n_agents}")
     learner = get_method(config.method.name).build(config, env)
+    missing = {k: v for k, v in environment_needs(env).items() if k not in learner.handles}
+    if missing:
+        raise ValueError(f"method {config.method.name} cannot run on {config.env}: it does not handle "
+                         + ", ".join(missing.values()))
+    early = bool(getattr(env, "ends_early", False))
+    has_avail = bool(getattr(env, "has_avail_actions", False))
+    wins = early and bool(getattr(env, "reports_win", False))
     rollouts, length = config.n_rollouts, config.episode_length
     env_params = env.default_params.replace(max_steps=length)
     # An on-policy method keeps exactly the episode batch it learns from.
     steps = length if learner.on_policy else config.capacity // rollouts
-    buffer = ReplayBuffer(steps, rollouts, n_agents, obs_dim, length, config.buffer_dtype)
+    buffer = ReplayBuffer(steps, rollouts, n_agents, obs_dim, length, config.buffer_dtype, ends_early=early,
+                          n_avail=max(env.n_actions) if has_avail else 0)
+    episode_metrics = EPISODE_METRICS[:3 if wins else 2] if early else ()
     if check_memory:
         check_buffer_fits(buffer, n_seeds)
 
@@ -142,29 +173,54 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True)
 
     def env_step(state: TrainState, step_index, buffer_start):
         key, k_act, k_env = jax.random.split(state.key, 3)
-        actions = learner.act(state.learner, state.obs, k_act, True, step_index)
+        avail = dict(avail=state.env_state.avail) if has_avail else {}
+        actions = learner.act(state.learner, state.obs, k_act, True, step_index, **avail)
         obs, env_state, reward, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, rollouts), state.env_state, actions, env_params)
-        buf = buffer.add(state.buffer, step_index, state.obs, actions, reward, info["next_obs"], buffer_start)
+        extras = {}
+        if early:
+            extras.update(terminal=info["terminal"], ended=info["ended"])
+        if has_avail:
+            extras.update(avail=state.env_state.avail, next_avail=info["next_avail"])
+        buf = buffer.add(state.buffer, step_index, state.obs, actions, reward, info["next_obs"], buffer_start,
+                         **extras)
         state = state.replace(buffer=buf, env_state=env_state, obs=obs, key=key, step=state.step + 1)
         do_update = round_due(step_index, buffer_start)
         state, sums = jax.lax.cond(
             do_update, lambda s: update_round(s, step_index, buffer_start),
             lambda s: (s, zeros_like_shapes(metric_shapes)), state)
         count = jnp.where(do_update, config.num_updates, 0)
-        return state, (reward, sums, count)
+        # the episodes that ended at this step (rollouts reset at any step when episodes end early)
+        ended = dict(ended=info["ended"], ret=info["episode_return"], length=info["episode_length"],
+                     won=info["won"] if wins else None) if early else None
+        return state, (reward, sums, count, ended)
+
+    def episode_stats(ended) -> dict:
+        """The batch's ended episodes: mean return per agent, count, mean length (and win rate)."""
+        done = ended["ended"].astype(jnp.float32)  # [T, R]
+        n = jnp.sum(done)
+        mean = lambda x: jnp.where(n > 0, jnp.sum(x, axis=(0, 1)) / jnp.maximum(n, 1), jnp.nan)  # noqa: E731
+        out = dict(episode_return=mean(ended["ret"] * done[..., None]), episodes_ended=n,
+                   episode_length=mean(ended["length"] * done))
+        if wins:
+            out["win_rate"] = mean(ended["won"].astype(jnp.float32) * done)
+        return out
 
     def episode_batch(state: TrainState, b, buffer_start):
         steps = b * length + jnp.arange(length, dtype=jnp.int32)
-        state, (rewards, sums, counts) = jax.lax.scan(lambda s, t: env_step(s, t, buffer_start), state, steps)
+        state, (rewards, sums, counts, ended) = jax.lax.scan(lambda s, t: env_step(s, t, buffer_start), state,
+                                                             steps)
         n = jnp.sum(counts)
         means = jax.tree.map(lambda m: jnp.where(n > 0, jnp.sum(m, axis=0) / jnp.maximum(n, 1), jnp.nan), sums)
         # One reduction per batch: the host loop stops a seed whose losses, gradient
         # norms (the summed update metrics) or parameters stopped being finite.
         finite = learner_is_finite(state) & jnp.all(jnp.stack(
             [jnp.all(jnp.isfinite(m)) for m in jax.tree.leaves(sums)] or [jnp.bool_(True)]))
-        metrics = dict(episode_return=jnp.mean(jnp.sum(rewards, axis=0), axis=0), n_updates=state.n_updates,
-                       updates_in_batch=n, finite=finite, **means)
+        if early:  # the episodes that ended in the batch
+            episodes = episode_stats(ended)
+        else:  # every rollout ran exactly one episode, this batch
+            episodes = dict(episode_return=jnp.mean(jnp.sum(rewards, axis=0), axis=0))
+        metrics = dict(n_updates=state.n_updates, updates_in_batch=n, finite=finite, **episodes, **means)
         return state, metrics
 
     def run(state: TrainState, first_batch, n_batches: int, buffer_start=0):
@@ -182,8 +238,10 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True)
         return run(init(key), 0, n_batches)
 
     return Trainer(config=config, env=env, buffer=buffer, init=init, run=run, train=train, act=learner.act,
-                   update_iteration=update_iteration, learner=learner, metric_names=learner.metric_names,
-                   metric_shapes={name: tuple(v.shape) for name, v in metric_shapes.items()})
+                   update_iteration=update_iteration, learner=learner,
+                   metric_names=episode_metrics + tuple(learner.metric_names),
+                   metric_shapes={**{name: () for name in episode_metrics},
+                                  **{name: tuple(v.shape) for name, v in metric_shapes.items()}})
 
 
 def learner_is_finite(state: TrainState) -> jax.Array:

@@ -7,7 +7,9 @@ line here.
 """
 from __future__ import annotations
 
+import envs_jax
 from maac_jax.config import ENV_DEFAULTS, ENVS, TrainConfig
+from maac_jax.environment import build_env
 from maac_jax.methods import coma, critics, maac, maddpg
 from maac_jax.methods.base import Data, Learner, MethodSpec
 
@@ -43,9 +45,20 @@ def get_method(name: str) -> MethodSpec:
 def default_config(env: str, method: str = "maac", **overrides) -> TrainConfig:
     """The paper's setup for ``env`` and ``method`` with flat ``overrides`` applied (shared fields and the
     method's own, by name; a field the method does not have is a ``ValueError`` naming it)."""
-    if env not in ENV_DEFAULTS:
-        raise ValueError(f"env: unknown environment {env!r}; valid: {', '.join(ENVS)}")
-    return get_method(method).make_config(env=env, **{**ENV_DEFAULTS[env], **overrides})
+    return get_method(method).make_config(env=env, **{**env_defaults(env, overrides.get("env_kwargs", ())),
+                                                       **overrides})
+
+
+def env_defaults(env: str, env_kwargs=()) -> dict:
+    """The shared-field defaults of ``env``: the paper's for its tasks; for any other environment its
+    own time limit as the episode length (the environment is built to read it)."""
+    if env in ENV_DEFAULTS:
+        return ENV_DEFAULTS[env]
+    if not isinstance(env, str) or not envs_jax.is_known(env):
+        raise ValueError(f"env: unknown environment {env!r}; valid: {', '.join(ENVS)}, "
+                         f"jaxmarl:NAME for a JaxMARL environment, or a name given to envs_jax.register")
+    built = build_env(env, dict(env_kwargs), None)
+    return dict(episode_length=int(built.default_params.max_steps))
 
 
 def config_from_dict(d: dict) -> TrainConfig:

@@ -24,6 +24,8 @@ from flax import struct
 
 from maac_jax.config import SHARED_FIELDS, MethodConfig, TrainConfig
 
+EVERYTHING = frozenset({"early_ends", "action_counts", "avail_actions"})  # Learner.handles of a method that does it all
+
 
 class Data:
     """What an update iteration may read: the replay buffer as of environment step ``step_index``.
@@ -76,10 +78,12 @@ class Learner(NamedTuple):
     Attributes:
       init: ``(key_a, key_b) -> state``, the method's state pytree (two independent keys: the
         trainer's first two streams, from which every method has drawn its initial weights).
-      act: ``(state, obs [..., A, D], key, explore, step=None) -> actions [..., A]``.  ``explore``
+      act: ``(state, obs [..., A, D], key, explore, step=None[, avail]) -> actions [..., A]``.  ``explore``
         (a Python bool) False: the greedy actions; True: the method's exploring actions, with
         ``step`` the run's environment step per rollout (what an annealed schedule reads, e.g.
-        COMA's epsilon); ``explore`` with ``step=None``: a sample of the policies themselves.
+        COMA's epsilon); ``explore`` with ``step=None``: a sample of the policies themselves.  ``avail``
+        (bool ``[..., A, U]``, passed only for an environment with available-action masks): the
+        actions that may be taken.
       update_iteration: ``(state, data: Data, key) -> (state, metrics)``: one iteration.
       metric_names: the keys of ``metrics`` in the order the CSV lists them; each metric is a scalar,
         ``[A]`` (per agent) or ``[H, A]`` (per head and agent).
@@ -90,6 +94,11 @@ class Learner(NamedTuple):
         optimiser states excluded), for parameter counts.
       on_policy: updates run on the episode batch just collected (once per batch, at its end), not on
         the replay schedule; the buffer then holds exactly one episode batch.
+      handles: what the method supports beyond the paper's tasks (:data:`maac_jax.train.NEEDS`):
+        ``early_ends`` (terminal flags in every target), ``action_counts`` (agents with fewer actions
+        than the largest count, masked), ``avail_actions`` (``act(..., avail=mask [..., A, U])`` and
+        the batches' ``avail``/``next_avail`` respected wherever the method samples or sums over
+        actions).  The trainer refuses an environment that needs what a method does not declare.
     """
 
     init: Callable
@@ -100,6 +109,7 @@ class Learner(NamedTuple):
     optimizers: Mapping[str, Any]
     parameters: Callable
     on_policy: bool = False
+    handles: frozenset = frozenset()
 
 
 @dataclasses.dataclass(frozen=True)

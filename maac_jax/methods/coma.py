@@ -21,9 +21,9 @@ import optax
 from flax import struct
 
 from maac_jax.config import MethodConfig, require
-from maac_jax.methods.base import Learner
+from maac_jax.methods.base import EVERYTHING, Learner
 from maac_jax.methods.sac import check_critic_hidden
-from maac_jax.networks import Policies, _uniform_init
+from maac_jax.networks import Policies, _uniform_init, action_masks, masked
 from maac_jax.optim import global_norm, torch_clip_by_global_norm
 
 @dataclasses.dataclass(frozen=True)
@@ -179,9 +179,19 @@ def epsilon_at(config, t) -> jax.Array:
     return jnp.maximum(m.epsilon_finish, m.epsilon_start - delta * t_env.astype(jnp.float32))
 
 
-def floored_probs(logits: jax.Array, epsilon) -> jax.Array:
-    """``(1 - eps) softmax(logits) + eps / U``, ``[..., U]``."""
-    return (1.0 - epsilon) * jax.nn.softmax(logits, axis=-1) + epsilon / logits.shape[-1]
+def floored_probs(logits: jax.Array, epsilon, mask=None) -> jax.Array:
+    """``(1 - eps) softmax(logits) + eps / U``, ``[..., U]``.
+
+    With ``mask`` (bool, broadcastable) as pymarl's controller does with
+    available actions: the softmax over the available actions, the floor
+    ``eps / n_available``, and 0 for every unavailable action.
+    """
+    if mask is None:
+        return (1.0 - epsilon) * jax.nn.softmax(logits, axis=-1) + epsilon / logits.shape[-1]
+    mask = jnp.broadcast_to(mask, logits.shape)
+    n_avail = jnp.sum(mask, axis=-1, keepdims=True).astype(logits.dtype)
+    pi = (1.0 - epsilon) * jax.nn.softmax(masked(logits, mask), axis=-1) + epsilon / n_avail
+    return jnp.where(mask, pi, 0.0)
 
 
 def counterfactual_baseline(pi: jax.Array, q_all: jax.Array) -> jax.Array:
@@ -206,6 +216,28 @@ def td_lambda_targets(rewards: jax.Array, target_q: jax.Array, gamma: float, td_
     return returns
 
 
+def td_lambda_targets_with_ends(rewards, next_q, terminal, ended, gamma: float, td_lambda: float) -> jax.Array:
+    """TD(lambda) returns ``[T, ...]`` over steps in which episodes end (rollouts reset inside the batch).
+
+    ``next_q [T, ...]``: the target value of each step's next state (its true
+    final observation where the episode ended); ``terminal``/``ended [T,
+    ...]``: a terminal end, any end (terminal or time limit).  The return does
+    not run across an end: ``G_t = r_t + gamma (1 - d_t) ((1 - lambda) Q'_t +
+    lambda G_{t+1})`` with ``G_{t+1} = Q'_t`` where the episode ended at ``t``
+    or at the batch's last step; pymarl's ``build_td_lambda_targets`` with its
+    terminal flags, for episodes that start and end anywhere in the batch.
+    """
+
+    def back(g_next, x):
+        r, q_next, term, end = x
+        follow = jnp.where(end, q_next, g_next)
+        g = r + gamma * (1.0 - term) * ((1.0 - td_lambda) * q_next + td_lambda * follow)
+        return g, g
+
+    _, returns = jax.lax.scan(back, next_q[-1], (rewards, next_q, terminal, ended), reverse=True)
+    return returns
+
+
 def make_critic_step_loss(critic):
     """``(params, obs [B, A, D], actions [B, A], targets [B, A]) -> (loss, (q_all [B, A, U], q [B, A]))``:
     ``mean_{b,i} (Q_i(s, a) - G)^2``, one step of the "seq" critic training."""
@@ -219,18 +251,20 @@ def make_critic_step_loss(critic):
 
 
 def make_policy_loss(policy):
-    """``(params, stats, obs [B, A, D], actions [B, A], q_all [B, A, U], epsilon) -> (loss, (stats, aux))``.
+    """``(params, stats, obs [B, A, D], actions [B, A], q_all [B, A, U], epsilon, mask=None) -> (loss, (stats, aux))``.
 
     ``-mean_{b,i} A_i log pi_i(a_i)`` with the epsilon-floored probabilities
     ``pi`` of the policies in training mode (batch statistics; ``stats`` are
     the updated running statistics) and ``A_i = Q_i(a) - b_i`` (no gradient).
-    ``aux``: ``advantage [B, A]`` and ``entropy [A]`` of the unfloored policies.
+    ``aux``: ``advantage [B, A]`` and ``entropy [A]`` of the unfloored policies.  ``mask``
+    (bool, broadcastable to ``[B, A, U]``): the available actions (see :func:`floored_probs`).
     """
 
-    def loss(params, stats, obs, actions, q_all, epsilon):
+    def loss(params, stats, obs, actions, q_all, epsilon, mask=None):
         logits, new_vars = policy.apply({"params": params, "batch_stats": stats}, obs, train=True,
                                         mutable=["batch_stats"])
-        pi = floored_probs(logits, epsilon)
+        pi = floored_probs(logits, epsilon, mask)
+        logits = masked(logits, mask)
         q_all = jax.lax.stop_gradient(q_all)
         q_taken = jnp.take_along_axis(q_all, actions[..., None], axis=-1)[..., 0]
         advantage = jax.lax.stop_gradient(q_taken - counterfactual_baseline(pi, q_all))
@@ -250,7 +284,9 @@ METRIC_NAMES = ("critic_loss", "critic_grad_norm", "policy_loss", "entropy", "po
 def build_coma(config, env):
     """The COMA :class:`~maac_jax.methods.base.Learner` (see the module docstring)."""
     m = config.method
-    n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, env.n_actions[0]
+    n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, max(env.n_actions)
+    masks = action_masks(env)
+    early = bool(getattr(env, "ends_early", False))
     length = config.episode_length
     policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.pol_hidden_dim)
     critic = COMACritic(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.critic_hidden_dim)
@@ -274,16 +310,19 @@ def build_coma(config, env):
         logits = policy.apply({"params": policy_params, "batch_stats": policy_stats}, flat, train=False)
         return logits.reshape(obs.shape[:-1] + (n_actions,))
 
-    def act(state: COMAState, obs, key, explore: bool, step=None):
+    def act(state: COMAState, obs, key, explore: bool, step=None, avail=None):
         """Actions ``[..., A]`` for ``obs [..., A, D]`` (running batch-norm statistics): greedy; or,
         exploring at global step ``step``, sampled from the epsilon-floored policies; or, exploring
-        with no step, sampled without the floor (pymarl's test mode)."""
+        with no step, sampled without the floor (pymarl's test mode).  Only available actions."""
         logits = logits_of(state.policy_params, state.policy_stats, obs)
+        mask = masks.of(avail) if masks.any else None
+        if mask is not None:
+            logits = masked(logits, mask)
         if not explore:
             return jnp.argmax(logits, -1)
         if step is None:
             return jax.random.categorical(key, logits, axis=-1)
-        return jax.random.categorical(key, jnp.log(floored_probs(logits, epsilon_at(config, step))), axis=-1)
+        return jax.random.categorical(key, jnp.log(floored_probs(logits, epsilon_at(config, step), mask)), axis=-1)
 
     def train_critic(critic_params, critic_opt, batch):
         """Seq-mode critic training, backwards over time; returns the new critic, its optimiser
@@ -307,21 +346,38 @@ def build_coma(config, env):
         batch = data.last_steps(length)  # [T, R, ...]
         epsilon = epsilon_at(config, data.step_index)
         n_rollouts = batch.obs.shape[1]
-        final_actions = act(state, batch.next_obs[-1], key, True, data.step_index)
-        obs = jnp.concatenate([batch.obs, batch.next_obs[-1:]])  # [T + 1, R, A, D]
-        actions = jnp.concatenate([batch.action, final_actions[None]])
-        target_q_all = critic.apply({"params": state.target_critic_params},
-                                    obs.reshape((-1, n_agents, obs_dim)), actions.reshape((-1, n_agents)))
-        target_q = jnp.take_along_axis(target_q_all, actions.reshape((-1, n_agents, 1)), axis=-1)[..., 0]
-        targets = td_lambda_targets(batch.reward, target_q.reshape(length + 1, n_rollouts, n_agents),
-                                    m.gamma, m.td_lambda)
+
+        def target_values(obs, actions):  # Q_target of the taken actions, [n, R, A] from [n, R, A, D], [n, R, A]
+            q_all = critic.apply({"params": state.target_critic_params},
+                                 obs.reshape((-1, n_agents, obs_dim)), actions.reshape((-1, n_agents)))
+            q = jnp.take_along_axis(q_all, actions.reshape((-1, n_agents, 1)), axis=-1)[..., 0]
+            return q.reshape(actions.shape)
+
+        if early:  # episodes end anywhere: every step's next value from its own next observation
+            avail = {} if batch.next_avail is None else dict(avail=batch.next_avail)
+            sampled = act(state, batch.next_obs, key, True, data.step_index, **avail)  # [T, R, A]
+            ended = batch.ended > 0  # [T, R]
+            following = jnp.concatenate([batch.action[1:], sampled[-1:]])
+            next_actions = jnp.where(ended[..., None], sampled, following)
+            next_q = target_values(batch.next_obs, next_actions)
+            targets = td_lambda_targets_with_ends(batch.reward, next_q, batch.terminal[..., None],
+                                                  ended[..., None], m.gamma, m.td_lambda)
+        else:
+            avail = {} if batch.next_avail is None else dict(avail=batch.next_avail[-1])
+            final_actions = act(state, batch.next_obs[-1], key, True, data.step_index, **avail)
+            obs = jnp.concatenate([batch.obs, batch.next_obs[-1:]])  # [T + 1, R, A, D]
+            actions = jnp.concatenate([batch.action, final_actions[None]])
+            targets = td_lambda_targets(batch.reward, target_values(obs, actions), m.gamma, m.td_lambda)
 
         critic_params, critic_opt, q_all, cmet = train_critic(
             state.critic_params, state.critic_opt, (batch.obs, batch.action, targets))
 
         flat = lambda x: x.reshape((length * n_rollouts,) + x.shape[2:])  # noqa: E731
+        mask = None
+        if masks.any:
+            mask = masks.of(None if batch.avail is None else flat(batch.avail))
         (ploss, (policy_stats, pmet)), pgrads = jax.value_and_grad(policy_loss, has_aux=True)(
-            state.policy_params, state.policy_stats, flat(batch.obs), flat(batch.action), flat(q_all), epsilon)
+            state.policy_params, state.policy_stats, flat(batch.obs), flat(batch.action), flat(q_all), epsilon, mask)
         pupd, policy_opt = policy_tx.update(pgrads, state.policy_opt, state.policy_params)
         policy_params = optax.apply_updates(state.policy_params, pupd)
 
@@ -341,4 +397,5 @@ def build_coma(config, env):
 
     return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=METRIC_NAMES,
                    networks=dict(policy=policy, critic=critic), optimizers=dict(critic=critic_tx, policy=policy_tx),
-                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params), on_policy=True)
+                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params), on_policy=True,
+                   handles=EVERYTHING)

@@ -233,7 +233,7 @@ def maddpg_sac_critic(config, env):
     by the number of agents; the clip stays ``critic_clip_per_agent * N`` over
     all critics together, as for MAAC.
     """
-    return CriticParts(ConcatenatingCritics(obs_dims=tuple(env.obs_dims), n_actions=env.n_actions[0],
+    return CriticParts(ConcatenatingCritics(obs_dims=tuple(env.obs_dims), n_actions=max(env.n_actions),
                                             hidden_dim=config.method.critic_hidden_dim))
 
 
@@ -256,7 +256,7 @@ def coma_sac_critic(config, env):
     MAAC clips its scaled gradient (both shared and per-agent parts) to that
     same threshold.
     """
-    return CriticParts(SharedCritic(obs_dims=tuple(env.obs_dims), n_actions=env.n_actions[0],
+    return CriticParts(SharedCritic(obs_dims=tuple(env.obs_dims), n_actions=max(env.n_actions),
                                     hidden_dim=config.method.critic_hidden_dim), shared=COMA_SHARED_PARAMS)
 
 

@@ -186,7 +186,7 @@ def attention_regulariser(attend_reg: float):
 def attention_critic(config, env, uniform: bool) -> CriticParts:
     m = config.method
     regulariser, metrics = attention_regulariser(m.attend_reg)
-    module = AttentionCritic(obs_dims=tuple(env.obs_dims), n_actions=env.n_actions[0],
+    module = AttentionCritic(obs_dims=tuple(env.obs_dims), n_actions=max(env.n_actions),
                              hidden_dim=m.critic_hidden_dim, attend_heads=m.attend_heads, uniform_attention=uniform)
     return CriticParts(module, SHARED_CRITIC_PARAMS, regulariser, metrics, ("attention_entropy",))
 

@@ -21,10 +21,11 @@ import numpy as np
 import optax
 
 from maac_jax.config import MethodConfig, require
-from maac_jax.methods.base import ActorCriticState, Learner
+from maac_jax.methods.base import EVERYTHING, ActorCriticState, Learner
 from maac_jax.methods.critics import true_entries
-from maac_jax.methods.sac import check_critic_hidden
-from maac_jax.networks import BN_MOMENTUM, StackedDense, batch_norm, input_mask
+from maac_jax.methods.sac import NO_MASKS, check_critic_hidden
+from maac_jax.networks import (BN_MOMENTUM, ActionMasks, StackedDense, action_masks, batch_norm, input_mask,
+                               logit_square_mean, masked)
 from maac_jax.optim import global_norm, per_agent_norm, soft_update, torch_adam, torch_clip_by_global_norm
 
 @dataclasses.dataclass(frozen=True)
@@ -282,7 +283,12 @@ class Losses(NamedTuple):
     policy_loss: Any
 
 
-def make_losses(config, nets: Networks, other_actions: str = "current") -> Losses:
+def agent_slice(mask, i):
+    """Agent ``i``'s row of a mask ``[..., A, U]`` (``i`` may be traced): ``[..., U]``; ``None`` stays ``None``."""
+    return None if mask is None else jax.lax.dynamic_index_in_dim(mask, i, axis=mask.ndim - 2, keepdims=False)
+
+
+def make_losses(config, nets: Networks, other_actions: str = "current", masks: ActionMasks = NO_MASKS) -> Losses:
     """Agent ``i``'s pieces of an update iteration, as pure functions (``i`` may be traced).
 
     - ``target_actions(target_policy_params, target_policy_stats, next_obs [B, A, D], i)``
@@ -294,8 +300,13 @@ def make_losses(config, nets: Networks, other_actions: str = "current") -> Losse
       the other agents' actions of the policy update (``current``: the current
       policies' greedy actions, every policy's statistics move; ``buffer``:
       the batch's; row ``i`` is replaced by the policy loss).
-    - ``policy_loss(policy_i, stats_i, critic_i, obs [B, A, D], others [B, A, U], gumbel [B, U], i)``
-      -> ``(loss, (new stats_i, logits_i [B, U]))``.
+    - ``policy_loss(policy_i, stats_i, critic_i, obs [B, A, D], others [B, A, U], gumbel [B, U], i,
+      avail=None)`` -> ``(loss, (new stats_i, logits_i [B, U]))``.
+
+    With ``masks`` the target, other and Gumbel actions are drawn among the
+    available actions (``target_actions(..., next_avail=)``, the batch's
+    ``avail``) and the logit regulariser averages agent ``i``'s own actions;
+    a batch with ``terminal`` flags does not bootstrap past a terminal step.
     """
     n_actions = nets.policy.out_dim
     gamma, reg, temperature = config.gamma, config.policy_reg, config.gumbel_temperature
@@ -303,13 +314,15 @@ def make_losses(config, nets: Networks, other_actions: str = "current") -> Losse
     def own_obs(obs, i):
         return jnp.swapaxes(jax.lax.dynamic_slice_in_dim(obs, i, 1, axis=1), 0, 1)  # [1, B, D]
 
-    def target_actions(target_params, target_stats, next_obs, i):
+    def target_actions(target_params, target_stats, next_obs, i, next_avail=None):
+        mask = masks.of(next_avail) if masks.any else None
         if nets.centralised:
             logits, upd = nets.policy.apply({"params": target_params, "batch_stats": target_stats}, next_obs,
                                             train=True, mutable=["batch_stats"])
-            return onehot_from_logits(logits), upd["batch_stats"]
+            return onehot_from_logits(masked(logits, mask)), upd["batch_stats"]
         logits, upd = nets.one_policy.apply({"params": take(target_params, i), "batch_stats": take(target_stats, i)},
                                             own_obs(next_obs, i), train=True, mutable=["batch_stats"])
+        logits = masked(logits, agent_slice(mask, i))
         onehot = jnp.zeros(next_obs.shape[:2] + (n_actions,), next_obs.dtype)
         onehot = jax.lax.dynamic_update_slice_in_dim(onehot, jnp.swapaxes(onehot_from_logits(logits), 0, 1), i, 1)
         return onehot, put(target_stats, upd["batch_stats"], i)
@@ -318,7 +331,10 @@ def make_losses(config, nets: Networks, other_actions: str = "current") -> Losse
         next_q = nets.one_critic.apply({"params": target_critic_i},
                                        nets.critic_part(batch.next_obs, target_onehot, i), train=True)[0, :, 0]
         reward = jax.lax.dynamic_index_in_dim(batch.reward, i, axis=1, keepdims=False)
-        y = jax.lax.stop_gradient(reward + gamma * next_q)
+        if batch.terminal is None:
+            y = jax.lax.stop_gradient(reward + gamma * next_q)
+        else:
+            y = jax.lax.stop_gradient(reward + gamma * (1.0 - batch.terminal) * next_q)
         onehot = jax.nn.one_hot(batch.action, n_actions, dtype=batch.obs.dtype)
         q = nets.one_critic.apply({"params": critic_i}, nets.critic_part(batch.obs, onehot, i), train=True)[0, :, 0]
         return jnp.mean(jnp.square(q - y)), q
@@ -327,18 +343,21 @@ def make_losses(config, nets: Networks, other_actions: str = "current") -> Losse
         if nets.centralised and other_actions == "current":
             logits, upd = nets.policy.apply({"params": policy_params, "batch_stats": policy_stats}, batch.obs,
                                             train=True, mutable=["batch_stats"])
+            if masks.any:
+                logits = masked(logits, masks.of(batch.avail))
             return jax.lax.stop_gradient(onehot_from_logits(logits)), upd["batch_stats"]
         return jax.nn.one_hot(batch.action, n_actions, dtype=batch.obs.dtype), policy_stats
 
-    def policy_loss(policy_i, stats_i, critic_i, obs, others, gumbel, i):
-        logits, upd = nets.one_policy.apply({"params": policy_i, "batch_stats": stats_i}, own_obs(obs, i),
-                                            train=True, mutable=["batch_stats"])
-        logits = logits[0]
+    def policy_loss(policy_i, stats_i, critic_i, obs, others, gumbel, i, avail=None):
+        raw, upd = nets.one_policy.apply({"params": policy_i, "batch_stats": stats_i}, own_obs(obs, i),
+                                         train=True, mutable=["batch_stats"])
+        raw = raw[0]
+        logits = masked(raw, agent_slice(masks.of(avail), i)) if masks.any else raw
         action = gumbel_straight_through(logits, gumbel, temperature)
         actions = jax.lax.dynamic_update_slice_in_dim(others, action[:, None, :], i, axis=1)
         q = nets.one_critic.apply({"params": jax.lax.stop_gradient(critic_i)},
                                   nets.critic_part(obs, actions, i), train=True)[0, :, 0]
-        loss = -jnp.mean(q) + reg * jnp.mean(jnp.square(logits))
+        loss = -jnp.mean(q) + reg * logit_square_mean(raw, agent_slice(masks.counts, i), (0, 1))
         return loss, (upd["batch_stats"], logits)
 
     return Losses(target_actions, critic_loss, other_actions_fn, policy_loss)
@@ -363,10 +382,11 @@ def entropy(logits):
 def make_learner(config, env, centralised: bool):
     """The MADDPG (``centralised``) or DDPG learner (see the module docstring)."""
     m = config.method
-    n_agents, width, n_actions = env.n_agents, env.max_obs_dim, env.n_actions[0]
+    n_agents, width, n_actions = env.n_agents, env.max_obs_dim, max(env.n_actions)
+    masks = action_masks(env)
     nets = make_networks(m, env.obs_dims, n_actions, centralised)
     rule = m.other_actions if centralised else "buffer"
-    losses = make_losses(m, nets, rule)
+    losses = make_losses(m, nets, rule, masks)
     critic_tx, policy_tx = critic_optimizer(m), policy_optimizer(m)
 
     def init(k_pol, k_crit):
@@ -381,13 +401,17 @@ def make_learner(config, env, centralised: bool):
                            policy_opt=jax.vmap(policy_tx.init)(pvars["params"]),
                            critic_opt=jax.vmap(critic_tx.init)(cparams))
 
-    def act(state: ActorCriticState, obs, key, explore: bool, step=None):
+    def act(state: ActorCriticState, obs, key, explore: bool, step=None, avail=None):
         """Actions ``[..., A]`` for ``obs [..., A, D]`` (running statistics): exploring, the hard
-        Gumbel-Softmax sample (a categorical sample of the logits); else greedy."""
+        Gumbel-Softmax sample (a categorical sample of the logits); else greedy (among the available
+        actions)."""
         del step
         flat = obs.reshape((-1,) + obs.shape[-2:])
         logits = nets.policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats}, flat,
                                    train=False)
+        if masks.any:
+            mask = masks.of(avail)
+            logits = masked(logits, mask if avail is None else mask.reshape(logits.shape))
         actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
 
@@ -433,6 +457,14 @@ def make_learner(config, env, centralised: bool):
         diag = lambda x: x[agents, :, agents]  # noqa: E731  [A_mb, B, A, ...] -> [A, B, ...]: agent i on minibatch i
         buffer_onehot = jax.nn.one_hot(batches.action, n_actions, dtype=batches.obs.dtype)  # [A_mb, B, A, U]
 
+        def own_mask(avail):
+            """Agent ``i``'s mask on minibatch ``i``, agent-major ``[A, B, U]`` (or ``[A, 1, U]``; ``None``)."""
+            if not masks.any:
+                return None
+            if avail is None:
+                return jnp.asarray(masks.counts)[:, None, :]
+            return diag(masks.of(avail))
+
         def parts(obs, onehot):
             """Each critic's input on its own minibatch, ``([A, B, .], [A, B, .])``, from ``[A_mb, B, A, .]``."""
             if centralised:
@@ -448,15 +480,22 @@ def make_learner(config, env, centralised: bool):
 
         # critics: agent i on minibatch i against the (fixed) target policies' greedy actions
         if centralised:  # every target policy on every minibatch
-            target_onehot = onehot_from_logits(jax.vmap(functools.partial(
-                policy_logits, state.target_policy_params, state.target_policy_stats))(batches.next_obs))
+            target_logits = jax.vmap(functools.partial(
+                policy_logits, state.target_policy_params, state.target_policy_stats))(batches.next_obs)
+            if masks.any:
+                target_logits = masked(target_logits, masks.of(batches.next_avail))
+            target_onehot = onehot_from_logits(target_logits)
             next_x = parts(batches.next_obs, target_onehot)
         else:  # own only: the diagonal
             own_next = diag(batches.next_obs)  # [A, B, D]
-            next_x = own_next, onehot_from_logits(jnp.swapaxes(policy_logits(
-                state.target_policy_params, state.target_policy_stats, jnp.swapaxes(own_next, 0, 1)), 0, 1))
+            next_x = own_next, onehot_from_logits(masked(jnp.swapaxes(policy_logits(
+                state.target_policy_params, state.target_policy_stats, jnp.swapaxes(own_next, 0, 1)), 0, 1),
+                own_mask(batches.next_avail)))
         next_q = nets.critic.apply({"params": state.target_critic_params}, next_x, train=True)[..., 0]
-        y = jax.lax.stop_gradient(diag(batches.reward) + m.gamma * next_q)  # [A, B]
+        if batches.terminal is None:
+            y = jax.lax.stop_gradient(diag(batches.reward) + m.gamma * next_q)  # [A, B]
+        else:  # minibatch i's terminal flags [A, B]
+            y = jax.lax.stop_gradient(diag(batches.reward) + m.gamma * (1.0 - batches.terminal) * next_q)
         x = parts(batches.obs, buffer_onehot)
 
         def critic_loss(params):
@@ -477,7 +516,7 @@ def make_learner(config, env, centralised: bool):
                 others, _ = losses.other_actions(pp, ps, batch, i)
                 policy_i = take(pp, i)
                 (ploss, (_, logits)), pgrad = policy_vg(policy_i, take(ps, i), take(cp, i), batch.obs, others,
-                                                        gumbel, i)
+                                                        gumbel, i, batch.avail)
                 popt_i = take(popt, i)
                 upd, popt_i = policy_tx.update(pgrad, popt_i, policy_i)
                 pp, popt = put(pp, optax.apply_updates(policy_i, upd), i), put(popt, popt_i, i)
@@ -490,12 +529,14 @@ def make_learner(config, env, centralised: bool):
             eye = (agents[:, None] == agents[None, :])[:, None, :, None]  # [A_mb, 1, A, 1]
 
             def policy_loss(params):
-                logits = stacked_policy(params, own_obs)  # [A, B, U]
+                raw = stacked_policy(params, own_obs)  # [A, B, U]
+                logits = masked(raw, own_mask(batches.avail))
                 action = gumbel_straight_through(logits, gumbels, m.gumbel_temperature)
                 onehot = jnp.where(eye, action[:, :, None, :], buffer_onehot)
                 q = nets.critic.apply({"params": jax.lax.stop_gradient(cp)}, parts(batches.obs, onehot),
                                       train=True)[..., 0]
-                loss = -jnp.mean(q, axis=1) + m.policy_reg * jnp.mean(jnp.square(logits), axis=(1, 2))
+                counts = None if masks.counts is None else jnp.asarray(masks.counts)[:, None, :]
+                loss = -jnp.mean(q, axis=1) + m.policy_reg * logit_square_mean(raw, counts, (1, 2))
                 return jnp.sum(loss), (loss, logits)
 
             (_, (ploss, logits)), pgrad = jax.value_and_grad(policy_loss, has_aux=True)(pp)
@@ -517,7 +558,7 @@ def make_learner(config, env, centralised: bool):
     return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=names,
                    networks=dict(policy=nets.policy, critic=nets.critic),
                    optimizers=dict(critic=critic_tx, policy=policy_tx),
-                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params))
+                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params), handles=EVERYTHING)
 
 
 def build_maddpg(config, env):

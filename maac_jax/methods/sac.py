@@ -22,8 +22,8 @@ import optax
 
 from maac_jax.buffer import Batch
 from maac_jax.config import MethodConfig, require
-from maac_jax.methods.base import ActorCriticState, Learner
-from maac_jax.networks import Policies
+from maac_jax.methods.base import EVERYTHING, ActorCriticState, Learner
+from maac_jax.networks import ActionMasks, Policies, action_masks, logit_square_mean, masked
 from maac_jax.optim import (global_norm, per_agent_clip, per_agent_norm, soft_update, torch_adam,
                             torch_clip_by_global_norm)
 
@@ -94,7 +94,11 @@ def sample_actions(key: jax.Array, logits: jax.Array):
     return actions, log_pi, log_probs
 
 
-def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, critic_metrics=None):
+NO_MASKS = ActionMasks(counts=None, dynamic=False)
+
+
+def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, critic_metrics=None,
+                masks: ActionMasks = NO_MASKS):
     """Returns ``(critic_loss, policy_loss)`` of soft actor-critic with the multi-agent baseline.
 
     ``critic`` is any module called as ``critic(obs, actions) -> (q [B, A],
@@ -107,6 +111,14 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
     critic_params, obs, key)`` returns ``(loss, (new_policy_stats, metrics))``.
     Gradients with respect to the first argument are the reference's (before
     the shared-gradient scaling and clipping, which the optimiser applies).
+
+    Beyond the paper's tasks: a batch with ``terminal`` flags does not
+    bootstrap past a terminal step (target ``r + (1 - d)(gamma Q' - log pi' /
+    reward_scale)``: neither the next value nor the next entropy term); with
+    ``masks`` (agents' action counts, available actions: ``policy_loss(...,
+    avail=)``, the batch's ``next_avail``) unavailable actions get no
+    probability in sampling, the baseline or the entropy, and the logit
+    regulariser averages each agent's own actions.
     """
     regulariser = regulariser or (lambda aux: 0.0)
     critic_metrics = critic_metrics or (lambda aux: {})
@@ -115,9 +127,15 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
         # Target policies and target critic run in training mode in the
         # reference: their batch norms use the statistics of this batch.
         next_logits, _ = policy.apply(target_policy_vars, batch.next_obs, train=True, mutable=["batch_stats"])
+        if masks.any:
+            next_logits = masked(next_logits, masks.of(batch.next_avail))
         next_actions, next_log_pi, _ = sample_actions(key, next_logits)
         next_q, _, _ = critic.apply({"params": target_critic_params}, batch.next_obs, next_actions)
-        target = batch.reward + cfg.gamma * next_q - next_log_pi / cfg.reward_scale
+        if batch.terminal is None:
+            target = batch.reward + cfg.gamma * next_q - next_log_pi / cfg.reward_scale
+        else:
+            live = 1.0 - batch.terminal[:, None]
+            target = batch.reward + live * (cfg.gamma * next_q - next_log_pi / cfg.reward_scale)
         target = jax.lax.stop_gradient(target)
         q, _, aux = critic.apply({"params": critic_params}, batch.obs, batch.action)
         mse = jnp.mean(jnp.square(q - target), axis=0)  # [A]
@@ -125,17 +143,18 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
         metrics = dict(critic_loss=loss, critic_mse=mse, **critic_metrics(aux))
         return loss, metrics
 
-    def policy_loss(policy_params, policy_stats, critic_params, obs, key):
-        logits, updates = policy.apply(
+    def policy_loss(policy_params, policy_stats, critic_params, obs, key, avail=None):
+        raw, updates = policy.apply(
             {"params": policy_params, "batch_stats": policy_stats}, obs, train=True, mutable=["batch_stats"]
         )
+        logits = masked(raw, masks.of(avail)) if masks.any else raw
         actions, log_pi, log_probs = sample_actions(key, logits)
         probs = jax.nn.softmax(logits, axis=-1)
         q, all_q, _ = critic.apply({"params": jax.lax.stop_gradient(critic_params)}, obs, actions)
         baseline = jnp.sum(all_q * probs, axis=-1)  # multi-agent advantage baseline b
         advantage = q - baseline
         signal = jax.lax.stop_gradient(log_pi / cfg.reward_scale - advantage)
-        per_agent = jnp.mean(log_pi * signal, axis=0) + cfg.policy_reg * jnp.mean(jnp.square(logits), axis=(0, 2))
+        per_agent = jnp.mean(log_pi * signal, axis=0) + cfg.policy_reg * logit_square_mean(raw, masks.counts, (0, 2))
         entropy = -jnp.mean(jnp.sum(log_probs * probs, axis=-1), axis=0)
         metrics = dict(policy_loss=per_agent, entropy=entropy)
         return jnp.sum(per_agent), (updates["batch_stats"], metrics)
@@ -188,11 +207,12 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
     """The SAC learner (see module docstring) of ``config`` (a ``TrainConfig`` whose method config is
     a :class:`SACConfig`) over ``critic_parts``."""
     m = config.method
-    n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, env.n_actions[0]
+    n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, max(env.n_actions)
+    masks = action_masks(env)
     policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.pol_hidden_dim)
     critic = critic_parts.module
     critic_loss, policy_loss = make_losses(policy, critic, loss_config(m), regulariser=critic_parts.regulariser,
-                                           critic_metrics=critic_parts.metrics)
+                                           critic_metrics=critic_parts.metrics, masks=masks)
     critic_tx = critic_optimizer(m, n_agents)
     policy_tx = policy_optimizer(m)
 
@@ -205,12 +225,15 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
                         critic_params=cparams, target_critic_params=cparams,
                         policy_opt=policy_tx.init(pvars["params"]), critic_opt=critic_tx.init(cparams))
 
-    def act(state: ActorCriticState, obs, key, explore: bool, step=None):
+    def act(state: ActorCriticState, obs, key, explore: bool, step=None, avail=None):
         """Actions ``[..., A]`` for observations ``[..., A, D]`` (running BN statistics): sampled from
-        the policies when exploring, else their argmax."""
+        the policies when exploring, else their argmax (among the available actions)."""
         del step
         flat = obs.reshape((-1,) + obs.shape[-2:])
         logits = policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats}, flat, train=False)
+        if masks.any:
+            mask = masks.of(avail)
+            logits = masked(logits, mask if avail is None else mask.reshape(logits.shape))
         actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
 
@@ -227,7 +250,7 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         critic_params = optax.apply_updates(state.critic_params, cupd)
 
         (_, (policy_stats, pmet)), pgrads = jax.value_and_grad(policy_loss, has_aux=True)(
-            state.policy_params, state.policy_stats, critic_params, batch.obs, k_policy)
+            state.policy_params, state.policy_stats, critic_params, batch.obs, k_policy, batch.avail)
         policy_norm = per_agent_norm(pgrads)
         pupd, policy_opt = policy_tx.update(pgrads, state.policy_opt, state.policy_params)
         policy_params = optax.apply_updates(state.policy_params, pupd)
@@ -247,4 +270,4 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         + critic_parts.metric_names
     return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=names,
                    networks=dict(policy=policy, critic=critic), optimizers=dict(critic=critic_tx, policy=policy_tx),
-                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params))
+                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params), handles=EVERYTHING)

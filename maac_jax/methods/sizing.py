@@ -91,7 +91,7 @@ class _RandomData:
         mask = jnp.asarray(np.arange(env.max_obs_dim)[None, :] < np.asarray(env.obs_dims)[:, None], jnp.float32)
         shape = lead + (env.n_agents, env.max_obs_dim)
         return Batch(obs=jax.random.normal(k_obs, shape) * mask, next_obs=jax.random.normal(k_next, shape) * mask,
-                     action=jax.random.randint(k_act, lead + (env.n_agents,), 0, env.n_actions[0], jnp.int32),
+                     action=jax.random.randint(k_act, lead + (env.n_agents,), 0, min(env.n_actions), jnp.int32),
                      reward=jax.random.normal(k_rew, lead + (env.n_agents,)))
 
     def sample(self, key, batch_size: int) -> Batch:
