@@ -4,7 +4,7 @@ Three agents walk on a ring of 6 cells; agent ``i`` has ``n_actions[i]``
 actions (4, 3, 4: move by 0..n-1 cells), so the counts differ.  Action 0 is
 always available; action ``k > 0`` is available when ``(pos + k) % 3 != 0``
 (a state-dependent mask).  Each agent is rewarded 1 on cell 3.  The episode
-ends early (terminal) when the positions sum to a multiple of 5 after at
+ends early (terminal) when the positions sum to a multiple of 7 after at
 least two steps; it is won when agent 0 then stands on cell 0.  Random
 starting cells.
 """
@@ -61,7 +61,7 @@ class ToyEnv:
         t = state.t + 1
         state = ToyState(pos=pos, t=t)
         reward = (pos == 3).astype(jnp.float32)
-        terminal = (jnp.sum(pos) % 5 == 0) & (t >= 2)
+        terminal = (jnp.sum(pos) % 7 == 0) & (t >= 2)
         done = jnp.full((3,), terminal)
         return self._obs(state), state, reward, done, dict(won=terminal & (pos[0] == 0))
 
