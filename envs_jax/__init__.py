@@ -1,11 +1,17 @@
-"""Pure-functional JAX particle environments of the MAAC paper.
+"""Pure-functional JAX particle environments of the MAAC paper, and JaxMARL's.
 
 >>> env = envs_jax.make("ctc")            # 8 agents: 6 collectors, 2 deposits
 >>> obs, state = env.reset(key)
 >>> obs, state, reward, done, info = env.step(key, state, actions)
 
 ``make(name, **sizes)`` builds a scenario; ``TimeLimit(env)`` adds the
-episode time limit with auto-reset.
+episode time limit with auto-reset.  What the trainer needs from an
+environment is written down in :mod:`envs_jax.protocol` (and checked by
+``envs_jax.protocol.check_env``).  ``make("jaxmarl:NAME", max_steps=...,
+**kwargs)`` wraps any JaxMARL environment with discrete actions into that
+protocol (:class:`envs_jax.jaxmarl.JaxMARLEnv`; needs the ``jaxmarl`` extra,
+imported only then), e.g. ``make("jaxmarl:MPE_simple_spread_v3",
+max_steps=25)`` or ``make("jaxmarl:HeuristicEnemySMAX", scenario="3m")``.
 """
 from __future__ import annotations
 
@@ -28,18 +34,25 @@ _ALIASES = {
 }
 
 ENV_NAMES = tuple(_REGISTRY)
+JAXMARL_PREFIX = "jaxmarl:"
 
 
 def make(name: str, **params):
-    """Builds a scenario by name (``ctc``, ``rover_tower``, ``coop_nav``).
+    """Builds a scenario by name (``ctc``, ``rover_tower``, ``coop_nav``), or ``jaxmarl:NAME``.
 
     Keyword arguments are the scenario's sizes, e.g. ``make("ctc", n_agents=12)``
-    or ``make("rover_tower", n_pairs=2)``.  Unknown names and bad sizes raise
-    ``ValueError``.
+    or ``make("rover_tower", n_pairs=2)``; for ``jaxmarl:NAME`` they are
+    :class:`envs_jax.jaxmarl.JaxMARLEnv`'s (``max_steps`` and the JaxMARL
+    constructor's).  Unknown names and bad sizes raise ``ValueError``.
     """
+    if name.startswith(JAXMARL_PREFIX):
+        from envs_jax.jaxmarl import JaxMARLEnv  # jaxmarl itself is imported only here
+
+        return JaxMARLEnv(name[len(JAXMARL_PREFIX):], **params)
     key = _ALIASES.get(name, name)
     if key not in _REGISTRY:
-        raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(ENV_NAMES)}")
+        raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(ENV_NAMES)}, "
+                         f"or {JAXMARL_PREFIX}NAME for a JaxMARL environment")
     try:
         return _REGISTRY[key](**params)
     except TypeError as e:  # an unknown keyword
