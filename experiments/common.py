@@ -24,7 +24,7 @@ from maac_jax.stopping import RunInterrupted, request_stop, stop_on_signals
 
 
 def build_parser(env: str, description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"python -m experiments.{env}", description=description,
+    p = argparse.ArgumentParser(prog=command_of(env), description=description,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--method", default="maac", metavar="NAME",
                    help=f"training method, one of: {', '.join(METHODS)} (the options below show its defaults; "
@@ -76,10 +76,12 @@ def add_tensorboard_flag(p: argparse.ArgumentParser) -> None:
                         "turns it on for the rest of the run")
 
 
-def main(env: str, description: str, argv=None, env_options=None, on_event=None) -> int:
+def main(env: str, description: str, argv=None, env_options=None, on_event=None, env_kwargs=None) -> int:
     """Parses ``argv`` and trains; ``env_options(parser)`` may add env-size flags
     and returns a function mapping parsed args to ``env_kwargs``; ``on_event``
-    is handed to :meth:`maac_jax.runner.Run.train`.
+    is handed to :meth:`maac_jax.runner.Run.train`; ``env_kwargs`` are the
+    environment's keywords where its defaults depend on them (a JaxMARL
+    environment's time limit).
 
     Exit codes: 0 done, 2 bad options or an unusable run folder (one line,
     no traceback), 3 done but some seed diverged (stopped at its last finite
@@ -95,7 +97,7 @@ def main(env: str, description: str, argv=None, env_options=None, on_event=None)
                 request_stop(_early_signals.pending[0])
                 raise RunInterrupted("stopped before the run started")
             method = _method_from(argv, env, description)
-            defaults = default_config(env, method=method)
+            defaults = default_config(env, method=method, **({"env_kwargs": env_kwargs} if env_kwargs else {}))
             parser = build_parser(env, description)
             to_kwargs = env_options(parser) if env_options else (lambda a: {})
             add_arguments(parser, defaults)
@@ -121,6 +123,13 @@ def main(env: str, description: str, argv=None, env_options=None, on_event=None)
 
 
 DIVERGED_EXIT = 3  # the exit code of a run in which some seed stopped being finite
+
+
+def command_of(env: str) -> str:
+    """The command that trains on ``env``."""
+    if env.startswith("jaxmarl:"):
+        return f"python -m experiments.jaxmarl {env[len('jaxmarl:'):]}"
+    return f"python -m experiments.{env}"
 
 
 def _method_from(argv, env, description) -> str:
@@ -266,7 +275,7 @@ def resume_overrides(parser, argv, args, env: str, run_dir=None, num_processes: 
     given = explicit_options(parser, argv) - {"resume", "coordinator", "num_processes", "process_id"}
     config, options = read_run_config(run_dir or args.resume)  # CheckpointError: handled by the caller
     if config.env != env:
-        parser.exit(2, f"error: {args.resume} is a {config.env} run; resume it with python -m experiments.{config.env}\n")
+        parser.exit(2, f"error: {args.resume} is a {config.env} run; resume it with {command_of(config.env)}\n")
     saved_config = dict(flat_fields(config), method=config.method.name)
     saved_options = dict(seeds=options.n_seeds * num_processes, out=options.out_dir)
     if "n_episodes" in given and args.n_episodes == options.n_episodes:

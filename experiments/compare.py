@@ -58,7 +58,7 @@ from experiments.comparison import (add_host_arguments, check_final_episodes, ch
                                     new_comparison_dir, plot_outputs, print_plan, set_n_episodes, train_comparison,
                                     write_outputs, write_partial_outputs)
 from maac_jax.cli import add_arguments, explicit_fields
-from maac_jax.config import ENVS
+from maac_jax.config import ENVS, JAXMARL_PREFIX
 from maac_jax.methods import METHODS, default_config
 from maac_jax.runner import RunOptions
 from maac_jax.stopping import stop_on_signals
@@ -71,12 +71,35 @@ def _pre_env(argv) -> str | None:
     return known.env
 
 
+def _env_name(value: str) -> str:
+    if value in ENVS or (value.startswith(JAXMARL_PREFIX) and len(value) > len(JAXMARL_PREFIX)):
+        return value
+    raise argparse.ArgumentTypeError(f"unknown task {value!r}; one of {', '.join(ENVS)} or jaxmarl:NAME")
+
+
+def _defaults_for_help(env: str, argv) -> "object":
+    """The defaults the options show: the task's (a JaxMARL task's time limit needs its keywords)."""
+    if env in ENVS:
+        return default_config(env)
+    from experiments.jaxmarl import _env_options, env_kwargs_of, with_defaults
+
+    pre = argparse.ArgumentParser(add_help=False)
+    _env_options(pre)
+    known, _ = pre.parse_known_args(argv)
+    try:
+        return default_config(env, env_kwargs=with_defaults(env, env_kwargs_of(known.env_kwargs_json, known.smax_map)))
+    except ValueError:
+        return default_config("rover_tower")  # the error is reported when the comparison's configs are made
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     env = _pre_env(argv)
     p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", choices=ENVS, help="the task (required unless --resume or --plot-only)")
+    p.add_argument("--env", metavar="ENV", type=_env_name,
+                   help=f"the task: {', '.join(ENVS)} or jaxmarl:NAME (a JaxMARL environment, with --env-kwargs / "
+                        "--smax-map); required unless --resume or --plot-only")
     p.add_argument("--methods", nargs="+", default=None, metavar="NAME",
                    help=f"methods to compare, or 'all' (default: all = {' '.join(METHODS)})")
     p.add_argument("--variant", action="append", default=[], metavar="METHOD:FIELD=VALUE[,...]",
@@ -88,8 +111,10 @@ def main(argv=None) -> int:
                         "a multiple of the episodes per batch")
     p.add_argument("--n-episodes", type=int, default=None,
                    help=f"episodes of every method (default: {RunOptions.n_episodes}; on --resume: extends them)")
-    to_kwargs = env_options_of(env)(p) if env in ENVS else (lambda a: {})
-    add_arguments(p, default_config(env if env in ENVS else "rover_tower"), every_method=True)
+    known_env = env in ENVS or (env or "").startswith(JAXMARL_PREFIX)
+    to_kwargs = env_options_of(env)(p) if known_env else (lambda a: {})
+    add_arguments(p, _defaults_for_help(env, argv) if known_env else default_config("rover_tower"),
+                  every_method=True)
     args = p.parse_args(argv)
 
     directory = None

@@ -179,7 +179,7 @@ def format_duration(seconds: float) -> str:
 
 # -- the comparison folder --------------------------------------------------------------------------------
 def new_comparison_dir(out: str, kind: str, env: str) -> Path:
-    base = Path(out) / kind / env
+    base = Path(out) / kind / env.replace(":", "-")  # jaxmarl:NAME -> jaxmarl-NAME
     stamp = time.strftime("%Y%m%d-%H%M%S")
     path, i = base / stamp, 1
     while path.exists():
@@ -433,7 +433,9 @@ def _write_final(directory: Path, name: str, stats: dict, title: str, what: str)
 
 # -- command line ------------------------------------------------------------------------------------
 def env_options_of(env: str):
-    """The env-size flags of ``python -m experiments.<env>``."""
+    """The env-size flags of ``python -m experiments.<env>`` (of ``experiments.jaxmarl`` for ``jaxmarl:NAME``)."""
+    if env.startswith("jaxmarl:"):
+        return importlib.import_module("experiments.jaxmarl")._env_options
     return importlib.import_module(f"experiments.{env}")._env_options
 
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax.base import ParticleEnv
 from envs_jax.render import render, write_gif
 from maac_jax.checkpoint import Checkpointer, CheckpointError
 from maac_jax.runner import read_run_config
@@ -38,23 +39,43 @@ def load_policies(run_dir: Path, step: int | None = None):
 
 
 def make_evaluate(trainer, n_episodes: int, greedy: bool):
+    """``evaluate(learner_state, key) -> (returns [N, A], states over time, extras)``: ``N`` episodes.
+
+    An episode that ends early (terminal) counts its rewards up to its end
+    (the environment resets and runs on to the time limit, uncounted);
+    ``extras`` then has each episode's ``length`` and, where the environment
+    reports wins, ``won``.  Available actions are respected.
+    """
     env, length = trainer.env, trainer.config.episode_length
     params = env.default_params.replace(max_steps=length)
+    early = bool(getattr(env, "ends_early", False))
+    has_avail = bool(getattr(env, "has_avail_actions", False))
+    wins = early and bool(getattr(env, "reports_win", False))
 
     def evaluate(learner_state, key):
         k_reset, k_run = jax.random.split(key)
         obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_episodes), params)
 
         def step(carry, k):
-            obs, state = carry
+            obs, state, running = carry
             k_act, k_env = jax.random.split(k)
-            actions = trainer.act(learner_state, obs, k_act, not greedy)  # not greedy: a sample of the policies
-            obs, state2, reward, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            avail = dict(avail=state.avail) if has_avail else {}
+            actions = trainer.act(learner_state, obs, k_act, not greedy, **avail)  # not greedy: a policy sample
+            obs, state2, reward, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k_env, n_episodes), state, actions, params)
-            return (obs, state2), (reward, state.env_state)
+            extras = {}
+            if early:  # the first episode of each rollout only
+                reward = reward * running[:, None]
+                extras["length"] = running.astype(jnp.int32)
+                if wins:
+                    extras["won"] = running & info["ended"] & info["won"]
+                running = running & ~info["ended"]
+            return (obs, state2, running), (reward, state.env_state, extras)
 
-        _, (rewards, states) = jax.lax.scan(step, (obs, state), jax.random.split(k_run, length))
-        return jnp.sum(rewards, axis=0), states  # [N, A] returns; states stacked over time
+        running = jnp.ones((n_episodes,), bool)
+        _, (rewards, states, extras) = jax.lax.scan(step, (obs, state, running), jax.random.split(k_run, length))
+        extras = jax.tree.map(lambda x: jnp.sum(x, axis=0), extras)  # lengths [N]; won [N]
+        return jnp.sum(rewards, axis=0), states, extras  # [N, A] returns; states stacked over time
 
     return jax.jit(evaluate)
 
@@ -82,21 +103,30 @@ def main(argv=None) -> int:
     gif_states = None
     for s in range(n_seeds):
         learner_state = jax.tree.map(lambda x: x[s], state.learner)
-        returns, states = evaluate(learner_state, jax.random.PRNGKey(args.seed + s))
+        returns, states, extras = evaluate(learner_state, jax.random.PRNGKey(args.seed + s))
         per_episode = np.asarray(returns).mean(axis=1)  # mean over agents
         mean = float(per_episode.mean())
         half = float(1.96 * per_episode.std(ddof=1) / np.sqrt(len(per_episode))) if len(per_episode) > 1 else 0.0
         seed = meta.get("seeds", list(range(n_seeds)))[s]
         results[str(seed)] = dict(mean=mean, ci95=half, episodes=len(per_episode),
                                   per_agent=np.asarray(returns).mean(axis=0).tolist())
-        print(f"seed {seed}: mean episode reward {mean:+.3f} +- {half:.3f} (95% CI, {len(per_episode)} episodes)")
+        more = ""
+        if "length" in extras:
+            results[str(seed)]["mean_length"] = float(np.mean(extras["length"]))
+            more += f", mean length {results[str(seed)]['mean_length']:.1f} steps"
+        if "won" in extras:
+            results[str(seed)]["win_rate"] = float(np.mean(extras["won"]))
+            more += f", win rate {results[str(seed)]['win_rate']:.3f}"
+        print(f"seed {seed}: mean episode reward {mean:+.3f} +- {half:.3f} (95% CI, {len(per_episode)} episodes){more}")
         if s == 0:
             gif_states = states
     all_means = [r["mean"] for r in results.values()]
     summary = dict(checkpoint_batches=meta["batches_done"], greedy=not args.stochastic, seeds=results,
                    mean_over_seeds=float(np.mean(all_means)))
     (out / "eval.json").write_text(json.dumps(summary, indent=2))
-    if not args.no_gif:
+    if not args.no_gif and not isinstance(trainer.env.env, ParticleEnv):
+        print(f"no GIF: {config.env} has no renderer here (the particle scenarios do)")
+    elif not args.no_gif:
         env = trainer.env.env
         frames = [render(env, jax.tree.map(lambda x: np.asarray(x[t, 0]), gif_states))
                   for t in range(config.episode_length)]

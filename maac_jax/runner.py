@@ -129,7 +129,7 @@ EVENTS = ("compile", "chunk", "save")
 
 
 def new_run_dir(out_dir: str, env: str, method: str = "maac") -> Path:
-    base = Path(out_dir) / env
+    base = Path(out_dir) / env.replace(":", "-")  # jaxmarl:NAME -> jaxmarl-NAME
     stamp = time.strftime("%Y%m%d-%H%M%S") + ("" if method == "maac" else f"-{method}")
     path = base / stamp
     i = 1
