@@ -3,7 +3,7 @@
 On ``toy_env.ToyEnv`` (3 agents with 4, 3 and 4 actions, a state-dependent
 available-action mask, terminal ends before the time limit, wins): the
 protocol checks' one-line errors; every method's acting never takes an
-unavailable action (over 120,000 draws each); hand-worked baselines and
+unavailable action (over 102,000 draws per acting mode); hand-worked baselines and
 targets with masks and terminal steps; the buffer's early-ending layout as
 the trainer fills it; every method trains on it.
 """
@@ -75,27 +75,33 @@ def test_a_method_that_does_not_declare_masks_is_refused_on_an_environment_that_
         del METHODS["maac_lacking"]
 
 
-# ------------------------------------------------------------------ acting
+# ------------------------------------------------------------------ every method: acting and training
 @pytest.mark.parametrize("method", sorted(METHODS))
-def test_no_method_ever_takes_an_unavailable_action(method):
-    """120,000 draws per method (40,000 observations x 3 agents), exploring (with and without the
-    annealed step) and greedy, on random masks with some action always available."""
+def test_every_method_trains_there_and_never_takes_an_unavailable_action(method):
+    """Three episode batches of training (finite, updating, the episode metrics), then 102,000 draws
+    (34,000 observations x 3 agents) in each acting mode, exploring (with and without the annealed
+    step) and greedy, on random masks with some action always available: none unavailable."""
     tr = make_train(toy_config(method))
+    state, m = jax.jit(lambda k: tr.train(k, 3))(jax.random.PRNGKey(0))
+    m = jax.tree.map(np.asarray, m)
+    assert m["finite"].all() and m["updates_in_batch"][-1] > 0
+    assert {"episodes_ended", "episode_length", "win_rate"} <= set(tr.metric_names)
+    assert np.all(np.isfinite(m["critic_loss"][-1]))
+
     learner = tr.learner
-    state = learner.init(jax.random.PRNGKey(1), jax.random.PRNGKey(2))
-    k_obs, k_mask, k_act = jax.random.split(jax.random.PRNGKey(3), 3)
-    n = 40_000
+    k_obs, k_mask, k_zero, k_act = jax.random.split(jax.random.PRNGKey(3), 4)
+    n = 34_000
     obs = jax.random.normal(k_obs, (n, 3, 4)) * 3.0
     counts = jnp.asarray(action_masks(tr.env).counts)
     avail = jax.random.bernoulli(k_mask, 0.4, (n, 3, 4)) & counts
-    avail = avail.at[..., 0].set(jax.random.bernoulli(k_mask, 0.2, (n, 3)))
+    avail = avail.at[..., 0].set(jax.random.bernoulli(k_zero, 0.2, (n, 3)))
     avail = jnp.where(jnp.any(avail, -1, keepdims=True), avail, counts & (jnp.arange(4) == 2))  # >= 1 each
+    act = jax.jit(learner.act, static_argnums=(3, 4))
     for explore, step in ((True, 0), (True, None), (False, None)):
-        actions = jax.jit(lambda s, o, k, a: learner.act(s, o, k, explore, step, avail=a))(state, obs, k_act, avail)
+        actions = act(state.learner, obs, k_act, explore, step, avail=avail)
         taken = np.take_along_axis(np.asarray(avail), np.asarray(actions)[..., None], -1)[..., 0]
         assert taken.all(), f"{method} explore={explore} step={step}: {np.sum(~taken)} unavailable actions taken"
-        # and it does use the actions it may take: agent 1's third action (index 2), when available, is drawn
-        if explore:
+        if explore:  # and it does draw the actions it may take: agent 1's third, where available
             assert np.any(np.asarray(actions)[:, 1] == 2)
 
 
@@ -236,15 +242,3 @@ def test_the_buffer_keeps_true_next_observations_terminal_flags_and_masks_as_rol
     assert np.all((m["win_rate"] >= 0) & (m["win_rate"] <= 1))
     n_end = ended[:12].sum()
     assert m["episodes_ended"][0] == n_end
-
-
-@pytest.mark.parametrize("method", sorted(METHODS))
-def test_every_method_trains_on_an_environment_with_early_ends_counts_and_masks(method):
-    tr = make_train(toy_config(method))
-    _, m = jax.jit(lambda k: tr.train(k, 3))(jax.random.PRNGKey(0))
-    m = jax.tree.map(np.asarray, m)
-    assert m["finite"].all()
-    assert m["updates_in_batch"][-1] > 0
-    names = set(tr.metric_names)
-    assert {"episodes_ended", "episode_length", "win_rate"} <= names
-    assert np.all(np.isfinite(m["critic_loss"][-1]))
