@@ -181,9 +181,9 @@ def tail_batches(label: str, episodes, last_episodes: int) -> int:
     return last_episodes // per_batch
 
 
-def final_table_md(stats: dict[str, dict], caption: str) -> str:
+def final_table_md(stats: dict[str, dict], caption: str, heading: str = "final reward") -> str:
     """``final.md``: a caption line and a Markdown table, one row per method."""
-    lines = [caption, "", "| method | final reward (mean ± s.e.) | seeds | episodes averaged |",
+    lines = [caption, "", f"| method | {heading} (mean ± s.e.) | seeds | episodes averaged |",
              "|---|---|---|---|"]
     for label, s in stats.items():
         se = "n/a" if math.isnan(s["se"]) else f"{s['se']:.3f}"
@@ -216,14 +216,16 @@ def _pyplot():
     return plt
 
 
-def curves_caption(n_seeds: int, window: int, rollouts: int | None) -> str:
+def curves_caption(n_seeds: int, window: int, rollouts: int | None, metric: str = METRIC) -> str:
     per = f" ({window * rollouts} episodes)" if rollouts else ""
-    return (f"{METRIC}; trailing moving average over {window} episode batch(es){per}; "
+    return (f"{metric}; trailing moving average over {window} episode batch(es){per}; "
             f"line: mean over {n_seeds} seed(s), band: 95 % Student-t interval over seeds")
 
 
-def plot_curves(curves: Curves, out_png, title: str, window: int | None = None, rollouts: int | None = None):
-    """``curves.png``: one line (mean over seeds) and one band (95 % t-interval) per method.
+def plot_curves(curves: Curves, out_png, title: str, window: int | None = None, rollouts: int | None = None,
+                ylabel: str = "mean episode reward", metric: str = METRIC):
+    """``curves.png``: one line (mean over seeds) and one band (95 % t-interval) per method
+    (``ylabel``/``metric``: what the curves are, for another quantity than the reward).
 
     Returns the matplotlib figure (saved, not closed: the caller closes it).
     """
@@ -240,11 +242,11 @@ def plot_curves(curves: Curves, out_png, title: str, window: int | None = None, 
         n_seeds.add(len(seeds))
     w = window or default_window(max(len(curves.matrix(lb)[0]) for lb in curves.labels))
     ax.set_xlabel("episodes")
-    ax.set_ylabel("mean episode reward")
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    caption = curves_caption(max(n_seeds), w, rollouts)
+    caption = curves_caption(max(n_seeds), w, rollouts, metric)
 
     fig.text(0.01, 0.01, "\n".join(textwrap.wrap(caption, 120)), fontsize=7, va="bottom")
     fig.tight_layout(rect=(0, 0.07, 1, 1))

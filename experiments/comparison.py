@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from experiments._analysis import Curves, final_stats, final_table_md, plot_curves, tail_length, whole_batches
 from experiments.common import add_checkpoint_arguments, add_tensorboard_flag
 from maac_jax.checkpoint import Checkpointer
@@ -341,11 +343,66 @@ def collect_curves(directory, labels=None):
     return Curves.from_rows(rows)
 
 
+def agent_teams(spec: dict) -> dict[str, list[int]]:
+    """``{team: agent indices}`` of a JaxMARL task whose agents form several teams by name (tag:
+    ``adversary_*`` and ``agent_*``); ``{}`` otherwise (one team, or the paper's tasks)."""
+    if not spec["env"].startswith("jaxmarl:"):
+        return {}
+    import envs_jax
+
+    built = envs_jax.make(spec["env"], **spec["entries"][0]["config"]["env_kwargs"])
+    groups: dict[str, list[int]] = {}
+    for i, name in enumerate(built.agents):
+        groups.setdefault(name.rsplit("_", 1)[0], []).append(i)
+    return groups if len(groups) > 1 else {}
+
+
+EXTRA = {  # name of an extra curve -> (y label, what it is)
+    "win_rate": ("win rate", "win rate: the fraction of the episodes that ended in the batch that were won"),
+    "team": ("mean episode return of team {team}",
+             "episode return of team {team}: its agents' returns averaged over the batch's rollouts and the team"),
+}
+
+
+def extra_curves(directory, labels=None) -> dict[str, Curves]:
+    """Curves besides the reward, from the runs' ``metrics.csv``: ``win_rate`` where the task reports wins
+    (SMAX), ``team-<name>`` per team where its agents form teams (MPE tag)."""
+    directory = Path(directory)
+    spec = load_comparison(directory)
+    teams = agent_teams(spec)
+    rows: dict[str, list] = {}
+    for e in spec["entries"]:
+        if labels is not None and e["label"] not in labels:
+            continue
+        n_batches = entry_batches(spec, e)
+        with open(directory / e["run"] / "metrics.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                if int(r["batch"]) >= n_batches:
+                    continue
+                base = dict(method=e["label"], seed=int(r["seed"]), episode=int(r["episodes"]))
+                if r.get("win_rate") not in (None, ""):
+                    rows.setdefault("win_rate", []).append(dict(base, reward=float(r["win_rate"])))
+                for team, idx in teams.items():
+                    value = float(np.mean([float(r[f"return_agent{i}"]) for i in idx]))
+                    rows.setdefault(f"team-{team}", []).append(dict(base, reward=value))
+    return {name: Curves.from_rows(v) for name, v in rows.items()}
+
+
+def _extra_words(name: str) -> tuple[str, str]:
+    if name.startswith("team-"):
+        ylabel, what = EXTRA["team"]
+        return ylabel.format(team=name[5:]), what.format(team=name[5:])
+    return EXTRA[name]
+
+
 def write_outputs(directory, window: int | None = None, log=print, final_episodes: int | None = None) -> dict:
-    """Writes ``curves.csv`` from the runs, then the figure and tables (:func:`plot_outputs`)."""
+    """Writes ``curves.csv`` (and ``curves-<extra>.csv``, :func:`extra_curves`) from the runs, then the
+    figures and tables (:func:`plot_outputs`)."""
     directory = Path(directory)
     path = collect_curves(directory).write(directory / "curves.csv")
     log(f"curves: {path}")
+    for name, curves in extra_curves(directory).items():
+        log(f"curves: {curves.write(directory / f'curves-{name}.csv')}")
     return plot_outputs(directory, window, log, final_episodes)
 
 
@@ -375,6 +432,8 @@ def write_partial_outputs(directory, window: int | None = None, log=print, final
     (out / "comparison.json").write_text(json.dumps(dict(spec, entries=[e for e in spec["entries"]
                                                                         if e["label"] in done]), indent=2))
     collect_curves(directory, done).write(out / "curves.csv")
+    for name, curves in extra_curves(directory, done).items():
+        curves.write(out / f"curves-{name}.csv")
     log(f"partial outputs of {len(done)} finished method(s) in {out}; not finished: "
         + (", ".join(f"{k} ({v})" for k, v in status.items() if v != "done") or "none"))
     return plot_outputs(out, window, log, final_episodes)
@@ -415,14 +474,28 @@ def plot_outputs(directory, window: int | None = None, log=print, final_episodes
         name = f"final-last{final_episodes}"
         _write_final(directory, name, window_stats, _title(spec, last), f"its last {final_episodes} episodes")
         log(f"table: {directory / (name + '.md')}")
+    for path in sorted(directory.glob("curves-*.csv")):  # win rates, teams' returns
+        name = path.stem[len("curves-"):]
+        ylabel, metric = _extra_words(name)
+        extra = Curves.read(path)
+        fig = plot_curves(extra, directory / f"curves-{name}.png", f"{_title(spec, last)}: {ylabel}", window,
+                          rollouts, ylabel=ylabel, metric=metric)
+        plt.close(fig)
+        _write_final(directory, f"final-{name}", final_stats(extra), _title(spec, last), what, quantity=metric)
+        log(f"figure: {directory / f'curves-{name}.png'}\ntable: {directory / f'final-{name}.md'}")
     return stats
 
 
-def _write_final(directory: Path, name: str, stats: dict, title: str, what: str) -> dict:
-    caption = (f"Final reward of {title}: per method the mean ± standard error over seeds of each seed's "
-               f"mean reward over {what}; reward: per agent the episode return averaged over the "
-               f"batch's rollouts, averaged over agents.")
-    (directory / f"{name}.md").write_text(final_table_md(stats, caption))
+def _write_final(directory: Path, name: str, stats: dict, title: str, what: str, quantity: str | None = None) -> dict:
+    if quantity is None:
+        caption = (f"Final reward of {title}: per method the mean ± standard error over seeds of each seed's "
+                   f"mean reward over {what}; reward: per agent the episode return averaged over the "
+                   f"batch's rollouts, averaged over agents.")
+    else:
+        caption = (f"Final value of {title}: per method the mean ± standard error over seeds of each seed's "
+                   f"mean over {what}; {quantity}.")
+    (directory / f"{name}.md").write_text(final_table_md(stats, caption, "final reward" if quantity is None
+                                                         else "final value"))
     with open(directory / f"{name}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["method", "mean", "se", "n_seeds", "first_episode", "last_episode"])

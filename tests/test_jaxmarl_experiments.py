@@ -63,5 +63,18 @@ def test_compare_takes_a_jaxmarl_task(tmp_path):
     spec = json.loads((folder / "comparison.json").read_text())
     assert spec["env"] == "jaxmarl:MPE_simple_tag_v3"
     assert (folder / "final.md").exists() and (folder / "curves.csv").exists()
+    # tag's two teams get their own curves and tables: the adversaries' mean return and the prey's
+    with open(folder / "runs" / "coma" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    with open(folder / "curves-team-adversary.csv") as f:
+        adversary = list(csv.DictReader(f))
+    with open(folder / "curves-team-agent.csv") as f:
+        prey = list(csv.DictReader(f))
+    assert len(adversary) == len(rows) == len(prey) == 4  # 2 seeds x 2 batches
+    for r, a, g in zip(rows, adversary, prey):
+        assert float(a["reward"]) == pytest.approx(sum(float(r[f"return_agent{i}"]) for i in range(3)) / 3)
+        assert float(g["reward"]) == pytest.approx(float(r["return_agent3"]))
+    assert "team adversary" in (folder / "final-team-adversary.md").read_text()
+    assert (folder / "curves-team-agent.png").exists()
     with pytest.raises(SystemExit):
         compare.main(["--env", "jaxmarl:", "--methods", "coma"])  # no name: argparse's one-line error
