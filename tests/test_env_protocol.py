@@ -10,6 +10,7 @@ the trainer fills it; every method trains on it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import flax.linen as nn
 import jax
@@ -33,6 +34,15 @@ OFF_POLICY = dict(buffer_size=600, batch_size=16, steps_per_update=6)
 
 def toy_config(method: str):
     return default_config("toy", method, **SMALL, **({} if method == "coma" else OFF_POLICY))
+
+
+@functools.lru_cache(maxsize=None)
+def trained(method: str):
+    """``(trainer, state, metrics)`` of 4 episode batches of ``method`` on the toy environment (one compile
+    per method for this file's tests)."""
+    tr = make_train(toy_config(method))
+    state, metrics = jax.jit(lambda k: tr.train(k, 4))(jax.random.PRNGKey(0))
+    return tr, state, jax.tree.map(np.asarray, metrics)
 
 
 # ------------------------------------------------------------------ the protocol's checks
@@ -78,12 +88,10 @@ def test_a_method_that_does_not_declare_masks_is_refused_on_an_environment_that_
 # ------------------------------------------------------------------ every method: acting and training
 @pytest.mark.parametrize("method", sorted(METHODS))
 def test_every_method_trains_there_and_never_takes_an_unavailable_action(method):
-    """Three episode batches of training (finite, updating, the episode metrics), then 102,000 draws
+    """Four episode batches of training (finite, updating, the episode metrics), then 102,000 draws
     (34,000 observations x 3 agents) in each acting mode, exploring (with and without the annealed
     step) and greedy, on random masks with some action always available: none unavailable."""
-    tr = make_train(toy_config(method))
-    state, m = jax.jit(lambda k: tr.train(k, 3))(jax.random.PRNGKey(0))
-    m = jax.tree.map(np.asarray, m)
+    tr, state, m = trained(method)
     assert m["finite"].all() and m["updates_in_batch"][-1] > 0
     assert {"episodes_ended", "episode_length", "win_rate"} <= set(tr.metric_names)
     assert np.all(np.isfinite(m["critic_loss"][-1]))
@@ -219,8 +227,7 @@ def test_coma_td_lambda_targets_do_not_run_across_episode_ends():
 
 # ------------------------------------------------------------------ the trainer on the toy environment
 def test_the_buffer_keeps_true_next_observations_terminal_flags_and_masks_as_rollouts_reset_anywhere():
-    tr = make_train(toy_config("maac"))
-    state, metrics = jax.jit(lambda k: tr.train(k, 4))(jax.random.PRNGKey(0))
+    _, state, metrics = trained("maac")
     buf = jax.tree.map(np.asarray, state.buffer)
     steps = 4 * 12
     obs, nxt, term, ended = buf.obs[:steps], buf.next_obs[:steps], buf.terminal[:steps], buf.ended[:steps]
