@@ -195,6 +195,13 @@ class TimeLimit:
 
     ``done`` is all ``False`` as in the reference: the time limit is a
     truncation, not a terminal state.
+
+    Any other environment of the protocol (:mod:`envs_jax.protocol`; no
+    batch-last ``_step_impl``) goes through :meth:`_generic_step`, which
+    also ends an episode at a terminal ``done`` (``ends_early``) and adds
+    ``terminal``, ``ended``, ``episode_length`` and, with available-action
+    masks, ``next_avail`` to ``info`` (the state's ``avail`` is the mask of
+    the observation acted on next).
     """
 
     env: Any
