@@ -62,18 +62,23 @@ def make(name: str, **params):
 def register(name: str, factory) -> None:
     """Makes ``make(name, **kwargs)`` build ``factory(**kwargs)``: an environment of the protocol
     (:mod:`envs_jax.protocol`) that the trainer and every method can then train on by name."""
-    if name in _REGISTRY or name in _ALIASES or name.startswith("jaxmarl:"):
+    if name in _REGISTRY or name in _ALIASES or name.startswith(JAXMARL_PREFIX):
         raise ValueError(f"environment name {name!r} is taken")
     _REGISTRY[name] = factory
 
 
+def is_jaxmarl(name: str) -> bool:
+    """Whether ``name`` is ``jaxmarl:NAME`` (a JaxMARL environment, :mod:`envs_jax.jaxmarl`)."""
+    return name.startswith(JAXMARL_PREFIX) and len(name) > len(JAXMARL_PREFIX)
+
+
 def is_known(name: str) -> bool:
     """Whether ``make`` knows ``name`` (a scenario, an alias, a registered environment or ``jaxmarl:NAME``)."""
-    return name in _REGISTRY or name in _ALIASES or (name.startswith("jaxmarl:") and len(name) > len("jaxmarl:"))
+    return name in _REGISTRY or name in _ALIASES or is_jaxmarl(name)
 
 
 __all__ = [
-    "make", "register", "is_known", "ENV_NAMES", "TimeLimit", "TimeLimitState", "WorldParams",
+    "make", "register", "is_known", "is_jaxmarl", "JAXMARL_PREFIX", "ENV_NAMES", "TimeLimit", "TimeLimitState", "WorldParams",
     "CooperativeTreasureCollection", "CTCState", "RoverTower", "RoverTowerState",
     "CooperativeNavigation", "CoopNavState",
 ]

@@ -34,6 +34,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax.core import WorldParams
+from envs_jax.protocol import capabilities
 
 
 def per_env(fn, nb: int):
@@ -211,7 +212,7 @@ class TimeLimit:
 
     def reset(self, key: jax.Array, params: WorldParams | None = None):
         obs, state = self.env.reset(key, params)
-        avail = self.env.avail_actions(state) if getattr(self.env, "has_avail_actions", False) else None
+        avail = self.env.avail_actions(state) if capabilities(self.env).avail_actions else None
         return obs, TimeLimitState(env_state=state, episode_return=jnp.zeros(self.env.n_agents, obs.dtype),
                                    avail=avail)
 
@@ -230,12 +231,12 @@ class TimeLimit:
         ``vmap`` the reset is computed for every environment and selected,
         as JaxMARL does too.
         """
-        env = self.env
+        env, can = self.env, capabilities(self.env)
         key_step, key_reset = jax.random.split(key)
         next_obs, env_state, reward, done, info = env.step(key_step, state.env_state, actions, params)
         episode_return = state.episode_return + reward
         time_up = env_state.t >= params.max_steps
-        terminal = jnp.any(done) if getattr(env, "ends_early", False) else jnp.zeros((), bool)
+        terminal = jnp.any(done) if can.ends_early else jnp.zeros((), bool)
         ended = time_up | terminal
         reset_obs, reset_state = env.reset(key_reset, params)
 
@@ -248,7 +249,7 @@ class TimeLimit:
         info.update(next_obs=next_obs, truncated=time_up & ~terminal, terminal=terminal, ended=ended,
                     episode_return=episode_return, episode_length=env_state.t)
         avail = None
-        if getattr(env, "has_avail_actions", False):
+        if can.avail_actions:
             next_avail = env.avail_actions(env_state)
             info["next_avail"] = next_avail
             avail = pick(env.avail_actions(reset_state), next_avail)

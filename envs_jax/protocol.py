@@ -45,11 +45,26 @@ one-line ``ValueError`` naming what is missing or of the wrong shape.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+class Capabilities(NamedTuple):
+    """The optional capabilities of an environment (absent attributes mean ``False``)."""
+
+    ends_early: bool
+    avail_actions: bool
+    reports_win: bool
+
+
+def capabilities(env) -> Capabilities:
+    """``env``'s :class:`Capabilities`: ``ends_early``, ``has_avail_actions``, ``reports_win``."""
+    return Capabilities(ends_early=bool(getattr(env, "ends_early", False)),
+                        avail_actions=bool(getattr(env, "has_avail_actions", False)),
+                        reports_win=bool(getattr(env, "reports_win", False)))
 
 
 def _count(name: str, value: Any) -> int:
@@ -86,7 +101,8 @@ def check_env(env, label: str = "environment") -> None:
         fail(f"max_obs_dim is {env.max_obs_dim}, max(obs_dims) is {width}")
     if not hasattr(env.default_params, "max_steps") or not hasattr(env.default_params, "replace"):
         fail("default_params has no max_steps field (a flax.struct with max_steps)")
-    has_avail = bool(getattr(env, "has_avail_actions", False))
+    can = capabilities(env)
+    has_avail = can.avail_actions
     if has_avail and not callable(getattr(env, "avail_actions", None)):
         fail("has_avail_actions is set but there is no avail_actions(state)")
 
@@ -117,7 +133,7 @@ def check_env(env, label: str = "environment") -> None:
         fail(f"step returns done {done.dtype}{list(done.shape)}, expected bool [{n}]")
     if not isinstance(info, dict):
         fail(f"step returns info of type {type(info).__name__}, expected a dict")
-    if getattr(env, "reports_win", False) and "won" not in info:
+    if can.reports_win and "won" not in info:
         fail("reports_win is set but step's info has no 'won'")
     if has_avail:
         avail = jax.eval_shape(env.avail_actions, state)

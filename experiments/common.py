@@ -13,6 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import envs_jax
 from maac_jax import distributed
 from maac_jax.checkpoint import CheckpointError
 from maac_jax.cli import add_arguments, flat_fields, from_args
@@ -127,8 +128,8 @@ DIVERGED_EXIT = 3  # the exit code of a run in which some seed stopped being fin
 
 def command_of(env: str) -> str:
     """The command that trains on ``env``."""
-    if env.startswith("jaxmarl:"):
-        return f"python -m experiments.jaxmarl {env[len('jaxmarl:'):]}"
+    if envs_jax.is_jaxmarl(env):
+        return f"python -m experiments.jaxmarl {env[len(envs_jax.JAXMARL_PREFIX):]}"
     return f"python -m experiments.{env}"
 
 

@@ -53,12 +53,14 @@ import argparse
 import sys
 from pathlib import Path
 
+import envs_jax
+
 from experiments.comparison import (add_host_arguments, check_final_episodes, check_resume_args, create_comparison,
                                     entries_from, entry_config, entry_configs, env_options_of, load_comparison,
                                     new_comparison_dir, plot_outputs, print_plan, set_n_episodes, train_comparison,
                                     write_outputs, write_partial_outputs)
 from maac_jax.cli import add_arguments, explicit_fields
-from maac_jax.config import ENVS, JAXMARL_PREFIX
+from maac_jax.config import ENVS
 from maac_jax.methods import METHODS, default_config
 from maac_jax.runner import RunOptions
 from maac_jax.stopping import stop_on_signals
@@ -72,7 +74,7 @@ def _pre_env(argv) -> str | None:
 
 
 def _env_name(value: str) -> str:
-    if value in ENVS or (value.startswith(JAXMARL_PREFIX) and len(value) > len(JAXMARL_PREFIX)):
+    if value in ENVS or envs_jax.is_jaxmarl(value):
         return value
     raise argparse.ArgumentTypeError(f"unknown task {value!r}; one of {', '.join(ENVS)} or jaxmarl:NAME")
 
@@ -81,11 +83,9 @@ def _defaults_for_help(env: str, argv) -> "object":
     """The defaults the options show: the task's (a JaxMARL task's time limit needs its keywords)."""
     if env in ENVS:
         return default_config(env)
-    from experiments.jaxmarl import _env_options, env_kwargs_of, with_defaults
+    from experiments.jaxmarl import env_flags, env_kwargs_of, with_defaults
 
-    pre = argparse.ArgumentParser(add_help=False)
-    _env_options(pre)
-    known, _ = pre.parse_known_args(argv)
+    known = env_flags(argv)
     try:
         return default_config(env, env_kwargs=with_defaults(env, env_kwargs_of(known.env_kwargs_json, known.smax_map)))
     except ValueError:
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
                         "a multiple of the episodes per batch")
     p.add_argument("--n-episodes", type=int, default=None,
                    help=f"episodes of every method (default: {RunOptions.n_episodes}; on --resume: extends them)")
-    known_env = env in ENVS or (env or "").startswith(JAXMARL_PREFIX)
+    known_env = env in ENVS or envs_jax.is_jaxmarl(env or "")
     to_kwargs = env_options_of(env)(p) if known_env else (lambda a: {})
     add_arguments(p, _defaults_for_help(env, argv) if known_env else default_config("rover_tower"),
                   every_method=True)

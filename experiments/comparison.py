@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+import envs_jax
 from experiments._analysis import Curves, final_stats, final_table_md, plot_curves, tail_length, whole_batches
 from experiments.common import add_checkpoint_arguments, add_tensorboard_flag
 from maac_jax.checkpoint import Checkpointer
@@ -346,10 +347,8 @@ def collect_curves(directory, labels=None):
 def agent_teams(spec: dict) -> dict[str, list[int]]:
     """``{team: agent indices}`` of a JaxMARL task whose agents form several teams by name (tag:
     ``adversary_*`` and ``agent_*``); ``{}`` otherwise (one team, or the paper's tasks)."""
-    if not spec["env"].startswith("jaxmarl:"):
+    if not envs_jax.is_jaxmarl(spec["env"]):
         return {}
-    import envs_jax
-
     built = envs_jax.make(spec["env"], **spec["entries"][0]["config"]["env_kwargs"])
     groups: dict[str, list[int]] = {}
     for i, name in enumerate(built.agents):
@@ -507,7 +506,7 @@ def _write_final(directory: Path, name: str, stats: dict, title: str, what: str,
 # -- command line ------------------------------------------------------------------------------------
 def env_options_of(env: str):
     """The env-size flags of ``python -m experiments.<env>`` (of ``experiments.jaxmarl`` for ``jaxmarl:NAME``)."""
-    if env.startswith("jaxmarl:"):
+    if envs_jax.is_jaxmarl(env):
         return importlib.import_module("experiments.jaxmarl")._env_options
     return importlib.import_module(f"experiments.{env}")._env_options
 

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_jax.base import ParticleEnv
+from envs_jax.protocol import capabilities
 from envs_jax.render import render, write_gif
 from maac_jax.checkpoint import Checkpointer, CheckpointError
 from maac_jax.runner import read_run_config
@@ -48,9 +49,8 @@ def make_evaluate(trainer, n_episodes: int, greedy: bool):
     """
     env, length = trainer.env, trainer.config.episode_length
     params = env.default_params.replace(max_steps=length)
-    early = bool(getattr(env, "ends_early", False))
-    has_avail = bool(getattr(env, "has_avail_actions", False))
-    wins = early and bool(getattr(env, "reports_win", False))
+    early, has_avail, wins = capabilities(env)
+    wins = early and wins
 
     def evaluate(learner_state, key):
         k_reset, k_run = jax.random.split(key)

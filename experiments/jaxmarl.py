@@ -24,6 +24,7 @@ if __name__ == "__main__":  # before the slow imports: a signal meanwhile reques
 
     install()
 
+import envs_jax  # noqa: E402
 from experiments.common import main as train_main  # noqa: E402
 from maac_jax.config import JAXMARL_PREFIX  # noqa: E402
 
@@ -60,9 +61,17 @@ def _env_options(parser):
     return lambda args: with_defaults(getattr(args, "env", None), env_kwargs_of(args.env_kwargs_json, args.smax_map))
 
 
+def env_flags(argv: list[str]) -> argparse.Namespace:
+    """``--env-kwargs``, ``--smax-map`` and ``--resume`` as given in ``argv`` (every other argument ignored)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    _env_options(pre)
+    pre.add_argument("--resume")
+    return pre.parse_known_args(argv)[0]
+
+
 def with_defaults(env: str | None, kwargs: dict) -> dict:
     """``kwargs`` with the SMAX map defaulting to ``3m`` for ``env`` (``NAME`` or ``jaxmarl:NAME``) of the SMAX family."""
-    name = (env or "")[len(JAXMARL_PREFIX):] if (env or "").startswith(JAXMARL_PREFIX) else env
+    name = env[len(JAXMARL_PREFIX):] if envs_jax.is_jaxmarl(env or "") else env
     if name in SMAX_FAMILY and "scenario" not in kwargs:
         return {**kwargs, "scenario": "3m"}
     return kwargs
@@ -101,10 +110,7 @@ def main(argv=None, on_event=None) -> int:
         print("error: give the JaxMARL environment's name, e.g. python -m experiments.jaxmarl MPE_simple_spread_v3 "
               "(see --help)", file=sys.stderr)
         return 2
-    pre = argparse.ArgumentParser(add_help=False)
-    _env_options(pre)
-    pre.add_argument("--resume")
-    known, _ = pre.parse_known_args(rest)
+    known = env_flags(rest)
     try:
         kwargs = env_kwargs_of(known.env_kwargs_json, known.smax_map)
         if known.resume:  # the environment is the saved run's: flags given again must agree with it
@@ -140,8 +146,6 @@ def _resumed_kwargs(run_dir: str, name: str, given: dict, any_given) -> dict:
 
 def _check_env(name: str, kwargs: dict) -> None:
     """Builds the environment once: an unknown name, bad keywords or continuous actions fail here, in one line."""
-    import envs_jax
-
     envs_jax.make(JAXMARL_PREFIX + name, **kwargs)
 
 

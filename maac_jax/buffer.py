@@ -260,29 +260,33 @@ class ReplayBuffer:
         def put(buf, x, i):
             return jax.lax.dynamic_update_index_in_dim(buf, x.astype(buf.dtype), i, axis=0)
 
-        stats = RewardStats(shift=shift, s1=s1, s1_c=s1_c, s2=s2, s2_c=s2_c)
-        extras = {}
+        common = dict(action=put(state.action, action, slot), reward=put(state.reward, reward, slot),
+                      stats=RewardStats(shift=shift, s1=s1, s1_c=s1_c, s2=s2, s2_c=s2_c))
         if self.n_avail:
-            extras.update(avail=put(state.avail, avail, slot), next_avail=put(state.next_avail, next_avail, slot))
+            common.update(avail=put(state.avail, avail, slot), next_avail=put(state.next_avail, next_avail, slot))
         if self.ends_early:
-            return BufferState(obs=put(state.obs, obs, slot), action=put(state.action, action, slot),
-                               reward=put(state.reward, reward, slot), final_obs=None, stats=stats,
-                               next_obs=put(state.next_obs, next_obs, slot), terminal=put(state.terminal, terminal, slot),
-                               ended=put(state.ended, ended, slot), **extras)
+            return BufferState(obs=put(state.obs, obs, slot), final_obs=None, next_obs=put(state.next_obs, next_obs, slot),
+                               terminal=put(state.terminal, terminal, slot), ended=put(state.ended, ended, slot),
+                               **common)
         obs_buf = put(state.obs, obs, slot)
         obs_buf = put(obs_buf, next_obs, nxt)  # overwritten by step t + 1's obs, equal unless an episode ended
         last = (t % self.episode_length) == self.episode_length - 1
         episode = (t // self.episode_length) % self.n_final
         final_now = jax.lax.dynamic_index_in_dim(state.final_obs, episode, axis=0, keepdims=False)
         final = put(state.final_obs, jnp.where(last, next_obs.astype(final_now.dtype), final_now), episode)
-        return BufferState(
-            obs=obs_buf,
-            action=put(state.action, action, slot),
-            reward=put(state.reward, reward, slot),
-            final_obs=final,
-            stats=stats,
-            **extras,
-        )
+        return BufferState(obs=obs_buf, final_obs=final, **common)
+
+    def _next_obs(self, state: BufferState, step, row=None):
+        """The true next observation of ``step`` (of rollout ``row``, or of every rollout), as stored."""
+        slot = step % self.slots
+        if self.ends_early:
+            return state.next_obs[slot] if row is None else state.next_obs[slot, row]
+        nxt = (step + 1) % self.slots
+        last = (step % self.episode_length) == self.episode_length - 1
+        episode = (step // self.episode_length) % self.n_final
+        final, following = ((state.final_obs[episode], state.obs[nxt]) if row is None
+                            else (state.final_obs[episode, row], state.obs[nxt, row]))
+        return jnp.where(last.reshape(last.shape + (1,) * (final.ndim - last.ndim)), final, following)
 
     def _extras(self, state: BufferState, index):
         """The optional fields of a :class:`Batch` at ``index`` (a tuple of slot/row index arrays)."""
@@ -315,14 +319,7 @@ class ReplayBuffer:
         step = t - age
         slot = step % self.slots
         obs = _widened(state.obs[slot, row])
-        if self.ends_early:
-            next_obs = _widened(state.next_obs[slot, row])
-        else:
-            nxt_slot = (step + 1) % self.slots
-            last = (step % self.episode_length) == self.episode_length - 1
-            episode = (step // self.episode_length) % self.n_final
-            next_obs = _widened(jnp.where(last[:, None, None], state.final_obs[episode, row],
-                                          state.obs[nxt_slot, row]))
+        next_obs = _widened(self._next_obs(state, step, row))
         reward = state.reward[slot, row]
         if normalize:
             mean, std = self.reward_mean_std(state, t, start)
@@ -342,15 +339,9 @@ class ReplayBuffer:
         t = jnp.asarray(t, jnp.int32)
         step = t - n + 1 + jnp.arange(n, dtype=jnp.int32)
         slot = step % self.slots
-        if self.ends_early:
-            next_obs = _widened(state.next_obs[slot])
-        else:
-            nxt_slot = (step + 1) % self.slots
-            last = (step % self.episode_length) == self.episode_length - 1
-            episode = (step // self.episode_length) % self.n_final
-            next_obs = _widened(jnp.where(last[:, None, None, None], state.final_obs[episode], state.obs[nxt_slot]))
         return Batch(obs=_widened(state.obs[slot]), action=state.action[slot].astype(jnp.int32),
-                     reward=state.reward[slot], next_obs=next_obs, **self._extras(state, (slot,)))
+                     reward=state.reward[slot], next_obs=_widened(self._next_obs(state, step)),
+                     **self._extras(state, (slot,)))
 
 
 def _widened(obs: jax.Array) -> jax.Array:

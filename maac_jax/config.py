@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 import envs_jax
 
 ENVS = ("ctc", "rover_tower", "coop_nav")
-JAXMARL_PREFIX = "jaxmarl:"  # env "jaxmarl:NAME": JaxMARL's environment NAME (envs_jax.jaxmarl)
+JAXMARL_PREFIX = envs_jax.JAXMARL_PREFIX  # env "jaxmarl:NAME": JaxMARL's environment NAME (envs_jax.jaxmarl)
 BUFFER_DTYPES = ("float32", "bfloat16", "float16")  # maac_jax.buffer.OBS_DTYPES
 
 # Per-environment defaults of the paper's experiments.
@@ -32,6 +32,13 @@ ENV_DEFAULTS = {
     "rover_tower": dict(episode_length=25),
     "coop_nav": dict(episode_length=25),
 }
+
+
+def check_env_name(env) -> None:
+    """``ValueError`` unless ``env`` names an environment ``envs_jax.make`` can build."""
+    if not isinstance(env, str) or not envs_jax.is_known(env):
+        raise ValueError(f"env: unknown environment {env!r}; valid: {', '.join(ENVS)}, "
+                         f"{JAXMARL_PREFIX}NAME for a JaxMARL environment, or a name given to envs_jax.register")
 
 
 def check_types(obj) -> None:
@@ -172,9 +179,7 @@ class TrainConfig:
     def __post_init__(self):
         if not isinstance(self.method, MethodConfig):
             raise ValueError(f"method must be a method's config (a MethodConfig), got {self.method!r}")
-        if not isinstance(self.env, str) or not envs_jax.is_known(self.env):
-            raise ValueError(f"env: unknown environment {self.env!r}; valid: {', '.join(ENVS)}, "
-                             f"{JAXMARL_PREFIX}NAME for a JaxMARL environment, or a name given to envs_jax.register")
+        check_env_name(self.env)
         kwargs = self.env_kwargs
         if isinstance(kwargs, dict):
             object.__setattr__(self, "env_kwargs", tuple(sorted(kwargs.items())))

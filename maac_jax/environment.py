@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import envs_jax
 from envs_jax.protocol import check_env
-from maac_jax.config import JAXMARL_PREFIX
 
 
 def build_env(name: str, env_kwargs: dict, episode_length: int):
@@ -12,7 +11,7 @@ def build_env(name: str, env_kwargs: dict, episode_length: int):
     A JaxMARL environment is built with the run's episode length as its own
     time limit (``max_steps``; ``None``: its own), so its ends and the trainer's agree.
     """
-    if name.startswith(JAXMARL_PREFIX) and episode_length is not None:
+    if envs_jax.is_jaxmarl(name) and episode_length is not None:
         return envs_jax.make(name, max_steps=episode_length, **env_kwargs)
     return envs_jax.make(name, **env_kwargs)
 

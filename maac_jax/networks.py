@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax.protocol import action_mask, capabilities
+
 BN_EPS = 1e-5
 BN_MOMENTUM = 0.1
 LEAKY_SLOPE = 0.01
@@ -162,10 +164,6 @@ class ActionMasks(NamedTuple):
     counts: Any
     dynamic: bool
 
-    @property
-    def any(self) -> bool:
-        return self.counts is not None or self.dynamic
-
     def of(self, avail=None):
         """The mask ``[..., A, U]`` (or ``[A, U]``) for ``avail`` (``None``: the counts alone); ``None``: no mask."""
         if avail is None:
@@ -175,14 +173,21 @@ class ActionMasks(NamedTuple):
         avail = jnp.asarray(avail, bool)
         return avail if self.counts is None else avail & jnp.asarray(self.counts)
 
+    def apply(self, logits, avail=None):
+        """``logits [..., A, U]`` with the actions outside :meth:`of` ``(avail)`` masked; unchanged (the very
+        array) when there is nothing to mask.  ``avail`` has the leading axes of ``logits`` or others of the
+        same size (an acting batch ``[..., A, U]`` whose logits were computed flat)."""
+        mask = self.of(avail)
+        if mask is not None and avail is not None:
+            mask = mask.reshape(logits.shape)
+        return masked(logits, mask)
+
 
 def action_masks(env) -> ActionMasks:
     """The :class:`ActionMasks` of a protocol environment (``n_actions``, ``has_avail_actions``)."""
     n_actions = np.asarray(env.n_actions)
-    counts = None
-    if np.any(n_actions != n_actions.max()):
-        counts = np.arange(n_actions.max())[None, :] < n_actions[:, None]
-    return ActionMasks(counts=counts, dynamic=bool(getattr(env, "has_avail_actions", False)))
+    counts = action_mask(n_actions) if np.any(n_actions != n_actions.max()) else None
+    return ActionMasks(counts=counts, dynamic=capabilities(env).avail_actions)
 
 
 def masked(logits, mask):

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs_jax.protocol import capabilities
 from maac_jax.buffer import BufferState, ReplayBuffer, check_buffer_fits
 from maac_jax.config import TrainConfig
 from maac_jax.environment import make_env
@@ -102,12 +103,13 @@ NEEDS = dict(early_ends="episodes that end early (terminal steps)",
 
 def environment_needs(env) -> dict[str, str]:
     """The :data:`NEEDS` a protocol environment makes of a method."""
+    can = capabilities(env)
     needs = {}
-    if getattr(env, "ends_early", False):
+    if can.ends_early:
         needs["early_ends"] = NEEDS["early_ends"]
     if len(set(env.n_actions)) > 1:
         needs["action_counts"] = NEEDS["action_counts"]
-    if getattr(env, "has_avail_actions", False):
+    if can.avail_actions:
         needs["avail_actions"] = NEEDS["avail_actions"]
     return needs
 
@@ -128,9 +130,8 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True)
     if missing:
         raise ValueError(f"method {config.method.name} cannot run on {config.env}: it does not handle "
                          + ", ".join(missing.values()))
-    early = bool(getattr(env, "ends_early", False))
-    has_avail = bool(getattr(env, "has_avail_actions", False))
-    wins = early and bool(getattr(env, "reports_win", False))
+    early, has_avail, wins = capabilities(env)
+    wins = early and wins
     rollouts, length = config.n_rollouts, config.episode_length
     env_params = env.default_params.replace(max_steps=length)
     # An on-policy method keeps exactly the episode batch it learns from.

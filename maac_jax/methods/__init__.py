@@ -7,8 +7,9 @@ line here.
 """
 from __future__ import annotations
 
-import envs_jax
-from maac_jax.config import ENV_DEFAULTS, ENVS, TrainConfig
+import functools
+
+from maac_jax.config import ENV_DEFAULTS, TrainConfig, check_env_name
 from maac_jax.environment import build_env
 from maac_jax.methods import coma, critics, maac, maddpg
 from maac_jax.methods.base import Data, Learner, MethodSpec
@@ -54,11 +55,14 @@ def env_defaults(env: str, env_kwargs=()) -> dict:
     own time limit as the episode length (the environment is built to read it)."""
     if env in ENV_DEFAULTS:
         return ENV_DEFAULTS[env]
-    if not isinstance(env, str) or not envs_jax.is_known(env):
-        raise ValueError(f"env: unknown environment {env!r}; valid: {', '.join(ENVS)}, "
-                         f"jaxmarl:NAME for a JaxMARL environment, or a name given to envs_jax.register")
-    built = build_env(env, dict(env_kwargs), None)
-    return dict(episode_length=int(built.default_params.max_steps))
+    check_env_name(env)
+    return dict(episode_length=_own_time_limit(env, tuple(sorted(dict(env_kwargs).items()))))
+
+
+@functools.lru_cache(maxsize=32)
+def _own_time_limit(env: str, env_kwargs: tuple) -> int:
+    """``env``'s own ``max_steps`` (built once per name and keywords: a comparison asks for every method)."""
+    return int(build_env(env, dict(env_kwargs), None).default_params.max_steps)
 
 
 def config_from_dict(d: dict) -> TrainConfig:

@@ -20,6 +20,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from envs_jax.protocol import capabilities
 from maac_jax.config import MethodConfig, require
 from maac_jax.methods.base import EVERYTHING, Learner
 from maac_jax.methods.sac import check_critic_hidden
@@ -286,7 +287,7 @@ def build_coma(config, env):
     m = config.method
     n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, max(env.n_actions)
     masks = action_masks(env)
-    early = bool(getattr(env, "ends_early", False))
+    early = capabilities(env).ends_early
     length = config.episode_length
     policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.pol_hidden_dim)
     critic = COMACritic(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.critic_hidden_dim)
@@ -315,9 +316,8 @@ def build_coma(config, env):
         exploring at global step ``step``, sampled from the epsilon-floored policies; or, exploring
         with no step, sampled without the floor (pymarl's test mode).  Only available actions."""
         logits = logits_of(state.policy_params, state.policy_stats, obs)
-        mask = masks.of(avail) if masks.any else None
-        if mask is not None:
-            logits = masked(logits, mask)
+        mask = masks.of(avail)
+        logits = masked(logits, mask)
         if not explore:
             return jnp.argmax(logits, -1)
         if step is None:
@@ -373,9 +373,7 @@ def build_coma(config, env):
             state.critic_params, state.critic_opt, (batch.obs, batch.action, targets))
 
         flat = lambda x: x.reshape((length * n_rollouts,) + x.shape[2:])  # noqa: E731
-        mask = None
-        if masks.any:
-            mask = masks.of(None if batch.avail is None else flat(batch.avail))
+        mask = masks.of(None if batch.avail is None else flat(batch.avail))
         (ploss, (policy_stats, pmet)), pgrads = jax.value_and_grad(policy_loss, has_aux=True)(
             state.policy_params, state.policy_stats, flat(batch.obs), flat(batch.action), flat(q_all), epsilon, mask)
         pupd, policy_opt = policy_tx.update(pgrads, state.policy_opt, state.policy_params)

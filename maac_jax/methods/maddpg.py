@@ -315,7 +315,7 @@ def make_losses(config, nets: Networks, other_actions: str = "current", masks: A
         return jnp.swapaxes(jax.lax.dynamic_slice_in_dim(obs, i, 1, axis=1), 0, 1)  # [1, B, D]
 
     def target_actions(target_params, target_stats, next_obs, i, next_avail=None):
-        mask = masks.of(next_avail) if masks.any else None
+        mask = masks.of(next_avail)
         if nets.centralised:
             logits, upd = nets.policy.apply({"params": target_params, "batch_stats": target_stats}, next_obs,
                                             train=True, mutable=["batch_stats"])
@@ -343,8 +343,7 @@ def make_losses(config, nets: Networks, other_actions: str = "current", masks: A
         if nets.centralised and other_actions == "current":
             logits, upd = nets.policy.apply({"params": policy_params, "batch_stats": policy_stats}, batch.obs,
                                             train=True, mutable=["batch_stats"])
-            if masks.any:
-                logits = masked(logits, masks.of(batch.avail))
+            logits = masks.apply(logits, batch.avail)
             return jax.lax.stop_gradient(onehot_from_logits(logits)), upd["batch_stats"]
         return jax.nn.one_hot(batch.action, n_actions, dtype=batch.obs.dtype), policy_stats
 
@@ -352,7 +351,7 @@ def make_losses(config, nets: Networks, other_actions: str = "current", masks: A
         raw, upd = nets.one_policy.apply({"params": policy_i, "batch_stats": stats_i}, own_obs(obs, i),
                                          train=True, mutable=["batch_stats"])
         raw = raw[0]
-        logits = masked(raw, agent_slice(masks.of(avail), i)) if masks.any else raw
+        logits = masked(raw, agent_slice(masks.of(avail), i))
         action = gumbel_straight_through(logits, gumbel, temperature)
         actions = jax.lax.dynamic_update_slice_in_dim(others, action[:, None, :], i, axis=1)
         q = nets.one_critic.apply({"params": jax.lax.stop_gradient(critic_i)},
@@ -384,6 +383,7 @@ def make_learner(config, env, centralised: bool):
     m = config.method
     n_agents, width, n_actions = env.n_agents, env.max_obs_dim, max(env.n_actions)
     masks = action_masks(env)
+    own_counts = None if masks.counts is None else jnp.asarray(masks.counts)[:, None, :]  # agent-major [A, 1, U]
     nets = make_networks(m, env.obs_dims, n_actions, centralised)
     rule = m.other_actions if centralised else "buffer"
     losses = make_losses(m, nets, rule, masks)
@@ -409,9 +409,7 @@ def make_learner(config, env, centralised: bool):
         flat = obs.reshape((-1,) + obs.shape[-2:])
         logits = nets.policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats}, flat,
                                    train=False)
-        if masks.any:
-            mask = masks.of(avail)
-            logits = masked(logits, mask if avail is None else mask.reshape(logits.shape))
+        logits = masks.apply(logits, avail)
         actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
 
@@ -458,12 +456,9 @@ def make_learner(config, env, centralised: bool):
         buffer_onehot = jax.nn.one_hot(batches.action, n_actions, dtype=batches.obs.dtype)  # [A_mb, B, A, U]
 
         def own_mask(avail):
-            """Agent ``i``'s mask on minibatch ``i``, agent-major ``[A, B, U]`` (or ``[A, 1, U]``; ``None``)."""
-            if not masks.any:
-                return None
-            if avail is None:
-                return jnp.asarray(masks.counts)[:, None, :]
-            return diag(masks.of(avail))
+            """Agent ``i``'s mask on minibatch ``i``, agent-major ``[A, B, U]`` (or the counts' ``[A, 1, U]``;
+            ``None``)."""
+            return own_counts if avail is None else diag(masks.of(avail))
 
         def parts(obs, onehot):
             """Each critic's input on its own minibatch, ``([A, B, .], [A, B, .])``, from ``[A_mb, B, A, .]``."""
@@ -482,8 +477,7 @@ def make_learner(config, env, centralised: bool):
         if centralised:  # every target policy on every minibatch
             target_logits = jax.vmap(functools.partial(
                 policy_logits, state.target_policy_params, state.target_policy_stats))(batches.next_obs)
-            if masks.any:
-                target_logits = masked(target_logits, masks.of(batches.next_avail))
+            target_logits = masks.apply(target_logits, batches.next_avail)
             target_onehot = onehot_from_logits(target_logits)
             next_x = parts(batches.next_obs, target_onehot)
         else:  # own only: the diagonal
@@ -535,8 +529,7 @@ def make_learner(config, env, centralised: bool):
                 onehot = jnp.where(eye, action[:, :, None, :], buffer_onehot)
                 q = nets.critic.apply({"params": jax.lax.stop_gradient(cp)}, parts(batches.obs, onehot),
                                       train=True)[..., 0]
-                counts = None if masks.counts is None else jnp.asarray(masks.counts)[:, None, :]
-                loss = -jnp.mean(q, axis=1) + m.policy_reg * logit_square_mean(raw, counts, (1, 2))
+                loss = -jnp.mean(q, axis=1) + m.policy_reg * logit_square_mean(raw, own_counts, (1, 2))
                 return jnp.sum(loss), (loss, logits)
 
             (_, (ploss, logits)), pgrad = jax.value_and_grad(policy_loss, has_aux=True)(pp)

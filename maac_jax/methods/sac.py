@@ -23,7 +23,7 @@ import optax
 from maac_jax.buffer import Batch
 from maac_jax.config import MethodConfig, require
 from maac_jax.methods.base import EVERYTHING, ActorCriticState, Learner
-from maac_jax.networks import ActionMasks, Policies, action_masks, logit_square_mean, masked
+from maac_jax.networks import ActionMasks, Policies, action_masks, logit_square_mean
 from maac_jax.optim import (global_norm, per_agent_clip, per_agent_norm, soft_update, torch_adam,
                             torch_clip_by_global_norm)
 
@@ -127,8 +127,7 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
         # Target policies and target critic run in training mode in the
         # reference: their batch norms use the statistics of this batch.
         next_logits, _ = policy.apply(target_policy_vars, batch.next_obs, train=True, mutable=["batch_stats"])
-        if masks.any:
-            next_logits = masked(next_logits, masks.of(batch.next_avail))
+        next_logits = masks.apply(next_logits, batch.next_avail)
         next_actions, next_log_pi, _ = sample_actions(key, next_logits)
         next_q, _, _ = critic.apply({"params": target_critic_params}, batch.next_obs, next_actions)
         if batch.terminal is None:
@@ -147,7 +146,7 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
         raw, updates = policy.apply(
             {"params": policy_params, "batch_stats": policy_stats}, obs, train=True, mutable=["batch_stats"]
         )
-        logits = masked(raw, masks.of(avail)) if masks.any else raw
+        logits = masks.apply(raw, avail)
         actions, log_pi, log_probs = sample_actions(key, logits)
         probs = jax.nn.softmax(logits, axis=-1)
         q, all_q, _ = critic.apply({"params": jax.lax.stop_gradient(critic_params)}, obs, actions)
@@ -231,9 +230,7 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         del step
         flat = obs.reshape((-1,) + obs.shape[-2:])
         logits = policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats}, flat, train=False)
-        if masks.any:
-            mask = masks.of(avail)
-            logits = masked(logits, mask if avail is None else mask.reshape(logits.shape))
+        logits = masks.apply(logits, avail)
         actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
 
