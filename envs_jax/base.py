@@ -9,7 +9,11 @@ array shapes) and exposes pure functions
 over ``flax.struct`` states.  ``params`` holds the dynamic constants
 (:class:`envs_jax.core.WorldParams`); ``None`` means the defaults.  ``obs`` is
 ``[n_agents, max_obs_dim]`` zero-padded, the true sizes being the static
-``obs_dims``.  ``actions`` are integers ``[n_agents]`` in ``0..4``.
+``obs_dims``.  ``actions`` are integers ``[n_agents]`` in ``0..4``, or, for a
+scenario built with ``continuous=True`` (the fork's ``discrete_action=False``
+mode), floats ``[n_agents, max(action_dims)]``: a mover's first two entries
+are its force ``u`` (scaled by the sensitivity, not clipped), a speaking
+tower's five its message.
 
 The plain ``step`` never resets; :class:`TimeLimit` does.
 
@@ -129,6 +133,13 @@ def check_count(name: str, value: Any, minimum: int = 1) -> int:
     return int(value)
 
 
+def check_flag(name: str, value: Any) -> bool:
+    """Validates a bool parameter, naming the field on failure."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
 def check_positive(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise ValueError(f"{name} must be a number, got {value!r}")
@@ -159,9 +170,27 @@ class ParticleEnv:
         return max(self.obs_dims)
 
     @property
+    def continuous_actions(self) -> bool:
+        """Whether actions are force (and message) vectors, the fork's continuous mode (``continuous=True``)."""
+        return bool(getattr(self, "continuous", False))
+
+    @property
     def n_actions(self) -> tuple[int, ...]:
-        """Number of discrete actions of every agent (5 for all of them)."""
+        """Number of discrete actions of every agent (5 for all of them); discrete mode only."""
+        if self.continuous_actions:
+            raise AttributeError(f"{self.name} built with continuous=True has action_dims, not n_actions")
         return (5,) * self.n_agents
+
+    @property
+    def action_dims(self) -> tuple[int, ...]:
+        """Size of every agent's action vector in continuous mode: 2, the force; continuous mode only."""
+        if not self.continuous_actions:
+            raise AttributeError(f"{self.name} has discrete actions (n_actions); build it with continuous=True "
+                                 "for action vectors")
+        return self._action_dims()
+
+    def _action_dims(self) -> tuple[int, ...]:
+        return (2,) * self.n_agents
 
     def _params(self, params: WorldParams | None) -> WorldParams:
         return self.default_params if params is None else params

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs_jax import core
-from envs_jax.base import ParticleEnv, check_count, check_positive, per_env
+from envs_jax.base import ParticleEnv, check_count, check_flag, check_positive, per_env
 
 DIM_C = 2
 
@@ -37,6 +37,7 @@ class CooperativeNavigation(ParticleEnv):
     n_agents: int = 3
     n_landmarks: int | None = None  # default: one per agent
     agent_size: float = 0.15
+    continuous: bool = False  # the fork's discrete_action=False: actions are 2-d forces
     name = "coop_nav"
     default_max_steps = 25
 
@@ -46,13 +47,14 @@ class CooperativeNavigation(ParticleEnv):
             object.__setattr__(self, "n_landmarks", self.n_agents)
         check_count("n_landmarks", self.n_landmarks)
         check_positive("agent_size", self.agent_size)
+        check_flag("continuous", self.continuous)
         n = self.n_agents
         table = core.make_entities(size=[self.agent_size] * n, mass=[1.0] * n, movable=[True] * n,
                                    collide=[True] * n)
         object.__setattr__(self, "agent_table", table)
 
     def __hash__(self):
-        return hash((type(self), self.n_agents, self.n_landmarks, self.agent_size))
+        return hash((type(self), self.n_agents, self.n_landmarks, self.agent_size, self.continuous))
 
     def __eq__(self, other):
         return type(self) is type(other) and hash(self) == hash(other)

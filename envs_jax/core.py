@@ -1,8 +1,8 @@
 """Particle-world physics as pure functions over arrays with a leading entity axis.
 
 Semantics follow the authors' fork of the multi-agent particle environments
-(see ``docs/semantics.md``): discrete one-hot actions, the double ``accel``
-factor, soft pairwise contact forces, damping, speed caps and Euler
+(see ``docs/semantics.md``): discrete one-hot actions or, in the fork's
+continuous mode, a 2-d force vector, the double ``accel`` factor, soft pairwise contact forces, damping, speed caps and Euler
 integration.
 
 Layout: every array has its *leading* axes explicit (entity, coordinate,
@@ -194,20 +194,35 @@ def move_direction(actions: jax.Array, dtype) -> jax.Array:
     return jnp.stack([is_(1) - is_(2), is_(3) - is_(4)], axis=1)
 
 
+def movement(actions: jax.Array, dtype) -> jax.Array:
+    """Movement vector ``u`` ``[A, 2, *b]`` of the agents' actions, before the sensitivity.
+
+    Integer actions ``[A, *b]`` in ``0..4`` (the fork's discrete mode) give
+    :func:`move_direction`; float actions ``[A, D, *b]`` (its continuous
+    mode, ``discrete_action=False``: ``u = a``, not clipped) give their first
+    two entries.  The dtype is static, so the choice is made when tracing.
+    """
+    if jnp.issubdtype(actions.dtype, jnp.floating):
+        return actions[:, :2].astype(dtype)
+    return move_direction(actions, dtype)
+
+
 def action_force(actions: jax.Array, table: EntityTable, n_agents: int, dtype) -> jax.Array:
     """Force of the agents' movement actions, ``[E, 2, *b]`` (zero for non-agents).
 
-    The reference multiplies the direction by a sensitivity (the agent's accel,
-    or 5 without one) and then the force by ``mass * accel`` (or ``mass``):
-    with accel 1.5 the force is ``2.25 * mass * direction``.
+    The reference multiplies the movement vector ``u`` (:func:`movement`) by
+    a sensitivity (the agent's accel, or 5 without one) and then the force by
+    ``mass * accel`` (or ``mass``): with accel 1.5 the force is ``2.25 * mass
+    * u``.
     """
-    nb = actions.ndim - 1
+    u = movement(actions, dtype)
+    nb = u.ndim - 2
     accel = table.accel[:n_agents]
     has_accel = ~np.isnan(accel)
     sensitivity = np.where(has_accel, accel, DEFAULT_SENSITIVITY)
     gain = table.mass[:n_agents] * np.where(has_accel, accel, 1.0) * sensitivity
     gain = np.where(table.movable[:n_agents], gain, 0.0)
-    force = move_direction(actions, dtype) * jnp.asarray(trail(gain, nb)[:, None], dtype)
+    force = u * jnp.asarray(trail(gain, nb)[:, None], dtype)
     pad = table.n - n_agents
     if not pad:
         return force
@@ -339,7 +354,8 @@ def physics_step(
 
     Args:
       p_pos, p_vel: ``[E, 2, *b]``.
-      actions: ``[n_agents, *b]`` integer movement actions.
+      actions: ``[n_agents, *b]`` integer movement actions, or ``[n_agents, D,
+        *b]`` float ones (continuous mode; see :func:`movement`).
       move_mask: optional static ``[n_agents]`` bool, agents whose action is
         a movement (others, e.g. speaking towers, exert no force).
     Returns:

@@ -26,7 +26,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax import core
-from envs_jax.base import ParticleEnv, check_count, check_positive, per_env
+from envs_jax.base import ParticleEnv, check_count, check_flag, check_positive, per_env
 
 PARKED = -999.0  # where a picked-up treasure waits for one step
 TREASURE_BOUND = 0.95
@@ -82,6 +82,7 @@ class CooperativeTreasureCollection(ParticleEnv):
     collector_size: float = 0.05
     deposit_size: float = 0.075
     treasure_size: float = 0.025
+    continuous: bool = False  # the fork's discrete_action=False: actions are 2-d forces
     name = "ctc"
     default_max_steps = 100
     materialise_outputs = True  # see ParticleEnv: 1.2x faster at batch 8192
@@ -92,6 +93,7 @@ class CooperativeTreasureCollection(ParticleEnv):
         check_count("n_visible", self.n_visible)
         for f in ("collector_size", "deposit_size", "treasure_size"):
             check_positive(f, getattr(self, f))
+        check_flag("continuous", self.continuous)
         c, d = self.n_collectors, self.n_deposits
         table = core.make_entities(
             size=[self.collector_size] * c + [self.deposit_size] * d,
@@ -105,7 +107,7 @@ class CooperativeTreasureCollection(ParticleEnv):
 
     def __hash__(self):
         return hash((type(self), self.n_collectors, self.n_deposits, self.n_visible,
-                     self.collector_size, self.deposit_size, self.treasure_size))
+                     self.collector_size, self.deposit_size, self.treasure_size, self.continuous))
 
     def __eq__(self, other):
         return type(self) is type(other) and hash(self) == hash(other)

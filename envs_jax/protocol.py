@@ -12,6 +12,11 @@ Sizes (static, Python values):
   ``n_actions``: the number of discrete actions of every agent (``A`` ints,
     may differ).  Actions are integers ``[A]``; an agent with fewer actions
     than ``U = max(n_actions)`` has the top ones masked everywhere.
+  Or, for continuous actions (``continuous_actions = True``), ``action_dims``
+    instead: the size of every agent's action vector (``A`` ints, may
+    differ).  Actions are float32 ``[A, max(action_dims)]`` in ``[-1, 1]``
+    (what the policies emit; an environment may accept more); an agent's
+    entries beyond its own size are ignored.
 
 Parameters:
   ``default_params``: a ``flax.struct`` pytree with an int field
@@ -67,6 +72,16 @@ def capabilities(env) -> Capabilities:
                         reports_win=bool(getattr(env, "reports_win", False)))
 
 
+def is_continuous(env) -> bool:
+    """Whether ``env`` takes action vectors (``continuous_actions``) rather than integers."""
+    return bool(getattr(env, "continuous_actions", False))
+
+
+def action_sizes(env) -> tuple[int, ...]:
+    """Every agent's number of discrete actions, or the size of its action vector when continuous."""
+    return tuple(env.action_dims) if is_continuous(env) else tuple(env.n_actions)
+
+
 def _count(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"environment protocol: {name} must be an int, got {value!r}")
@@ -82,20 +97,22 @@ def check_env(env, label: str = "environment") -> None:
     def fail(what: str):
         raise ValueError(f"{label} does not follow the environment protocol (envs_jax.protocol): {what}")
 
-    for attr in ("n_agents", "obs_dims", "n_actions", "default_params", "reset", "step"):
+    continuous = is_continuous(env)
+    sizes = "action_dims" if continuous else "n_actions"
+    for attr in ("n_agents", "obs_dims", sizes, "default_params", "reset", "step"):
         if not hasattr(env, attr):
             fail(f"it has no {attr!r}")
     n = _count("n_agents", env.n_agents)
-    obs_dims, n_actions = tuple(env.obs_dims), tuple(env.n_actions)
+    obs_dims, n_actions = tuple(env.obs_dims), action_sizes(env)
     if len(obs_dims) != n:
         fail(f"obs_dims has {len(obs_dims)} entries for {n} agents")
     if len(n_actions) != n:
-        fail(f"n_actions has {len(n_actions)} entries for {n} agents")
+        fail(f"{sizes} has {len(n_actions)} entries for {n} agents")
     for i, (d, u) in enumerate(zip(obs_dims, n_actions)):
         if _count(f"obs_dims[{i}]", d) < 1:
             fail(f"agent {i} has observation size {d}")
-        if _count(f"n_actions[{i}]", u) < 1:
-            fail(f"agent {i} has {u} actions")
+        if _count(f"{sizes}[{i}]", u) < 1:
+            fail(f"agent {i} has {u} {'action entries' if continuous else 'actions'}")
     width, u_max = max(obs_dims), max(n_actions)
     if getattr(env, "max_obs_dim", width) != width:
         fail(f"max_obs_dim is {env.max_obs_dim}, max(obs_dims) is {width}")
@@ -103,6 +120,8 @@ def check_env(env, label: str = "environment") -> None:
         fail("default_params has no max_steps field (a flax.struct with max_steps)")
     can = capabilities(env)
     has_avail = can.avail_actions
+    if continuous and has_avail:
+        fail("continuous actions cannot have available-action masks (has_avail_actions)")
     if has_avail and not callable(getattr(env, "avail_actions", None)):
         fail("has_avail_actions is set but there is no avail_actions(state)")
 
@@ -116,11 +135,14 @@ def check_env(env, label: str = "environment") -> None:
         fail(f"reset returns observations {obs.dtype}{list(obs.shape)}, expected float [{n}, {width}]")
     if not hasattr(state, "t"):
         fail("its state has no step counter t")
-    actions = jax.ShapeDtypeStruct((n,), jnp.int32)
+    if continuous:
+        actions = jax.ShapeDtypeStruct((n, u_max), jnp.float32)
+    else:
+        actions = jax.ShapeDtypeStruct((n,), jnp.int32)
     try:
         out = jax.eval_shape(env.step, key, state, actions, params)
     except Exception as e:  # noqa: BLE001
-        fail(f"step(key, state, actions [{n}], params) failed: {type(e).__name__}: "
+        fail(f"step(key, state, actions {list(actions.shape)}, params) failed: {type(e).__name__}: "
              f"{str(e).splitlines()[0] if str(e) else ''}")
     if not isinstance(out, tuple) or len(out) != 5:
         fail("step must return (obs, state, reward, done, info)")

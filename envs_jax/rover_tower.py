@@ -25,7 +25,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax import core
-from envs_jax.base import ParticleEnv, check_count, check_positive, per_env
+from envs_jax.base import ParticleEnv, check_count, check_flag, check_positive, per_env
 
 DIM_C = 5  # communication symbols
 
@@ -40,7 +40,8 @@ class RoverTowerState:
       p_vel: same shape; only rovers ever move.
       t: step within the episode.
       c: ``[2 * n_pairs, 5]`` communication state: zeros for rovers, the
-        one-hot of the symbol each tower sent this step.
+        one-hot of the symbol each tower sent this step (in continuous mode
+        the 5-vector it sent, as the fork copies it).
       tower_rover: ``[n_pairs]`` int, the rover paired with each tower.
       tower_goal: ``[n_pairs]`` int, each tower's goal landmark.
     """
@@ -59,6 +60,7 @@ class RoverTower(ParticleEnv):
     n_landmarks: int = 6
     agent_size: float = 0.075
     landmark_size: float = 0.04
+    continuous: bool = False  # the fork's discrete_action=False: rovers push a 2-d force, towers send a 5-vector
     name = "rover_tower"
     default_max_steps = 25
 
@@ -67,6 +69,7 @@ class RoverTower(ParticleEnv):
         check_count("n_landmarks", self.n_landmarks)
         check_positive("agent_size", self.agent_size)
         check_positive("landmark_size", self.landmark_size)
+        check_flag("continuous", self.continuous)
         p = self.n_pairs
         table = core.make_entities(
             size=[self.agent_size] * p,
@@ -79,7 +82,8 @@ class RoverTower(ParticleEnv):
         object.__setattr__(self, "rover_table", table)
 
     def __hash__(self):
-        return hash((type(self), self.n_pairs, self.n_landmarks, self.agent_size, self.landmark_size))
+        return hash((type(self), self.n_pairs, self.n_landmarks, self.agent_size, self.landmark_size,
+                     self.continuous))
 
     def __eq__(self, other):
         return type(self) is type(other) and hash(self) == hash(other)
@@ -92,6 +96,10 @@ class RoverTower(ParticleEnv):
     def obs_dims(self) -> tuple[int, ...]:
         p = self.n_pairs
         return (p + DIM_C + 4,) * p + (p + 4,) * p
+
+    def _action_dims(self) -> tuple[int, ...]:
+        """Continuous mode: a rover's 2-d force, a tower's 5-d message (copied into its communication state)."""
+        return (2,) * self.n_pairs + (DIM_C,) * self.n_pairs
 
     @property
     def goal_threshold(self) -> float:
@@ -128,7 +136,10 @@ class RoverTower(ParticleEnv):
         # Rovers have no contacts: action force and integration only.
         force = core.action_force(actions[:p], self.rover_table, p, dtype)
         pos, vel = core.integrate(state.p_pos[:p], state.p_vel[:p], force, self.rover_table, params)
-        speech = core.one_hot(actions[p:], DIM_C, dtype)
+        if jnp.issubdtype(actions.dtype, jnp.floating):  # continuous mode: the message as sent
+            speech = actions[p:, :DIM_C].astype(dtype)
+        else:
+            speech = core.one_hot(actions[p:], DIM_C, dtype)
         state = state.replace(
             p_pos=jnp.concatenate([pos, state.p_pos[p:]], axis=0),
             p_vel=jnp.concatenate([vel, state.p_vel[p:]], axis=0),

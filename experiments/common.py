@@ -72,6 +72,15 @@ def sweep_of(args) -> Sweep | None:
                      [parse_axis(a, ZIP_FLAG) for a in args.sweep_zip])
 
 
+def add_continuous_option(p: argparse.ArgumentParser):
+    """``--continuous``: the fork's continuous mode (``discrete_action=False``); returns ``args -> env_kwargs``
+    (empty without it, so a discrete run's saved config is what it always was)."""
+    p.add_argument("--continuous", action="store_true",
+                   help="continuous actions, the particle-env fork's discrete_action=False mode: a 2-d force "
+                        "per mover (and a 5-d message per Rover-Tower tower); COMA and COMA+SAC refuse it")
+    return lambda args: {"continuous": True} if args.continuous else {}
+
+
 def add_process_arguments(p: argparse.ArgumentParser) -> None:
     """``--coordinator``, ``--num-processes``, ``--process-id``: a run split over processes (hosts)."""
     g = p.add_argument_group("several processes / hosts (maac_jax.distributed; each trains its slice of the seeds)")
@@ -337,7 +346,7 @@ def resume_overrides(parser, argv, args, env: str, run_dir=None, num_processes: 
         elif dest in saved_config:
             old = saved_config[dest]
         else:  # an environment-size option: its value in the saved env_kwargs, if named alike
-            old = saved_config["env_kwargs"].get(dest, _MISSING)
+            old = saved_config["env_kwargs"].get(dest, False if dest == "continuous" else _MISSING)
         if not _same(old, value):
             refused.append(f"{flags.get(dest, dest)} (saved {'?' if old is _MISSING else old!r}, given {value!r})")
     if refused:

@@ -10,12 +10,13 @@ if __name__ == "__main__":  # before the slow imports: a signal meanwhile reques
 
     install()
 
-from experiments.common import main  # noqa: E402
+from experiments.common import add_continuous_option, main  # noqa: E402
 
 
 def _env_options(parser):
     parser.add_argument("--n-agents", type=int, default=3, help="agents (and landmarks)")
-    return lambda args: {"n_agents": args.n_agents}
+    continuous = add_continuous_option(parser)
+    return lambda args: {"n_agents": args.n_agents, **continuous(args)}
 
 
 if __name__ == "__main__":

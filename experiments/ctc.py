@@ -14,14 +14,15 @@ if __name__ == "__main__":  # before the slow imports: a signal meanwhile reques
     install()
 
 from envs_jax.ctc import PRESETS  # noqa: E402
-from experiments.common import main  # noqa: E402
+from experiments.common import add_continuous_option, main  # noqa: E402
 
 
 def _env_options(parser):
     sizes = ", ".join(f"{n} ({c}+{d})" for n, (c, d) in sorted(PRESETS.items()))
     parser.add_argument("--n-agents", type=int, default=8, choices=sorted(PRESETS),
                         help=f"CTC preset, agents (collectors + deposits): {sizes}")
-    return lambda args: {"n_agents": args.n_agents}
+    continuous = add_continuous_option(parser)
+    return lambda args: {"n_agents": args.n_agents, **continuous(args)}
 
 
 if __name__ == "__main__":

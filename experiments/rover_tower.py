@@ -13,13 +13,14 @@ if __name__ == "__main__":  # before the slow imports: a signal meanwhile reques
 
     install()
 
-from experiments.common import main  # noqa: E402
+from experiments.common import add_continuous_option, main  # noqa: E402
 
 
 def _env_options(parser):
     parser.add_argument("--n-pairs", type=int, default=4, help="rover-tower pairs")
     parser.add_argument("--n-landmarks", type=int, default=6, help="landmarks")
-    return lambda args: {"n_pairs": args.n_pairs, "n_landmarks": args.n_landmarks}
+    continuous = add_continuous_option(parser)
+    return lambda args: {"n_pairs": args.n_pairs, "n_landmarks": args.n_landmarks, **continuous(args)}
 
 
 if __name__ == "__main__":

@@ -10,8 +10,9 @@ With ``S`` steps of capacity the step ring has ``S + 1`` slots (the newest
 step's successor slot holds its next observation).
 
 Bytes per transition, ``A`` agents, padded observation size ``D``, float32:
-``4 A D`` (observation, once) + ``4 A`` (reward) + ``A`` (int8 action), plus
-``4 A D / T`` for final observations: 2,800 bytes for 8-agent CTC
+``4 A D`` (observation, once) + ``4 A`` (reward) + ``A`` (int8 action; ``4 A U``
+for continuous action vectors of size ``U``), plus ``4 A D / T`` for final
+observations: 2,800 bytes for 8-agent CTC
 (``D = 86``), i.e. 2.8 GB at 1e6 transitions, against 5.5 GB for the
 reference's separate obs/next-obs arrays.
 
@@ -51,7 +52,7 @@ class Batch(NamedTuple):
 
     Attributes:
       obs: ``[B, A, D]``.
-      action: ``[B, A]`` int.
+      action: ``[B, A]`` int, or ``[B, A, U]`` float32 action vectors (continuous actions).
       reward: ``[B, A]`` (already standardised when the config says so).
       next_obs: ``[B, A, D]``.
       terminal: ``[B]`` float, 1 where the episode ended in a terminal state at
@@ -95,7 +96,8 @@ class BufferState:
 
     Attributes:
       obs: ``[S + 1, R, A, D]`` observation acted on at each step slot.
-      action: ``[S + 1, R, A]`` int8 actions.
+      action: ``[S + 1, R, A]`` int8 actions, or ``[S + 1, R, A, U]`` float32
+        action vectors (continuous actions, ``action_size = U``).
       reward: ``[S + 1, R, A]`` raw rewards.
       final_obs: ``[E, R, A, D]`` true next observation of each episode's
         last step, by episode number modulo ``E`` (``None`` with ``next_obs``).
@@ -144,10 +146,13 @@ class ReplayBuffer:
         final-observation ring.
       n_avail: ``U`` when the environment reports available actions (each
         step stores the masks of its observation and of the next), else 0.
+      action_size: ``U`` for continuous actions (each step stores float32
+        action vectors ``[R, A, U]``, sampled as they are), else 0 (int8
+        discrete actions, sampled as int32).
     """
 
     def __init__(self, capacity_steps: int, n_rollouts: int, n_agents: int, obs_dim: int, episode_length: int,
-                 obs_dtype: str = "float32", ends_early: bool = False, n_avail: int = 0):
+                 obs_dtype: str = "float32", ends_early: bool = False, n_avail: int = 0, action_size: int = 0):
         if capacity_steps < 2:
             raise ValueError(f"capacity_steps must be >= 2, got {capacity_steps}")
         if str(obs_dtype) not in OBS_DTYPES:
@@ -161,6 +166,9 @@ class ReplayBuffer:
         self.episode_length = int(episode_length)
         self.ends_early = bool(ends_early)
         self.n_avail = int(n_avail)
+        self.action_size = int(action_size)
+        if self.action_size and self.n_avail:
+            raise ValueError("ReplayBuffer: continuous actions (action_size) have no available-action masks")
         self.n_final = 0 if self.ends_early else self.steps // self.episode_length + 2
 
     @property
@@ -171,7 +179,7 @@ class ReplayBuffer:
         """Memory of one buffer state, in bytes."""
         r, a, d = self.n_rollouts, self.n_agents, self.obs_dim
         w = self.obs_dtype.itemsize
-        per_slot = r * a * (w * d + 4 + 1)
+        per_slot = r * a * (w * d + 4 + (4 * self.action_size if self.action_size else 1))
         if self.ends_early:
             per_slot += r * a * w * d + 2 * r
         per_slot += 2 * r * a * self.n_avail
@@ -198,7 +206,7 @@ class ReplayBuffer:
     def resized(self, capacity_steps: int, obs_dtype: str | None = None) -> "ReplayBuffer":
         """The same layout with another capacity (and observation dtype)."""
         return ReplayBuffer(capacity_steps, self.n_rollouts, self.n_agents, self.obs_dim, self.episode_length,
-                            obs_dtype or self.obs_dtype.name, self.ends_early, self.n_avail)
+                            obs_dtype or self.obs_dtype.name, self.ends_early, self.n_avail, self.action_size)
 
     def init(self, dtype=None) -> BufferState:
         """Empty contents; observations in ``dtype`` (default: the buffer's ``obs_dtype``)."""
@@ -208,7 +216,8 @@ class ReplayBuffer:
         early, u = self.ends_early, self.n_avail
         return BufferState(
             obs=jnp.zeros((m, r, a, d), dtype),
-            action=jnp.zeros((m, r, a), jnp.int8),
+            action=(jnp.zeros((m, r, a, self.action_size), jnp.float32) if self.action_size
+                    else jnp.zeros((m, r, a), jnp.int8)),
             reward=jnp.zeros((m, r, a), jnp.float32),
             final_obs=None if early else jnp.zeros((self.n_final, r, a, d), dtype),
             stats=RewardStats(shift=zeros_a, s1=zeros_a, s1_c=zeros_a, s2=zeros_a, s2_c=zeros_a),
@@ -230,7 +239,8 @@ class ReplayBuffer:
 
     def add(self, state: BufferState, t, obs, action, reward, next_obs, start=0, terminal=None, avail=None,
             next_avail=None, ended=None) -> BufferState:
-        """Adds step ``t``: ``obs``/``next_obs [R, A, D]``, ``action``/``reward [R, A]``.
+        """Adds step ``t``: ``obs``/``next_obs [R, A, D]``, ``action``/``reward [R, A]`` (continuous:
+        ``action [R, A, U]``).
 
         ``next_obs`` must be the true next observation (not the reset one).
         ``terminal``/``ended [R]`` (an early-ending layout) and ``avail``/``next_avail
@@ -288,6 +298,10 @@ class ReplayBuffer:
                             else (state.final_obs[episode, row], state.obs[nxt, row]))
         return jnp.where(last.reshape(last.shape + (1,) * (final.ndim - last.ndim)), final, following)
 
+    def _actions(self, stored):
+        """Sampled actions: int32 indices, or the stored float32 vectors."""
+        return stored if self.action_size else stored.astype(jnp.int32)
+
     def _extras(self, state: BufferState, index):
         """The optional fields of a :class:`Batch` at ``index`` (a tuple of slot/row index arrays)."""
         out = {}
@@ -324,7 +338,7 @@ class ReplayBuffer:
         if normalize:
             mean, std = self.reward_mean_std(state, t, start)
             reward = (reward - mean) / jnp.where(std > 0, std, 1.0)
-        return Batch(obs=obs, action=state.action[slot, row].astype(jnp.int32), reward=reward, next_obs=next_obs,
+        return Batch(obs=obs, action=self._actions(state.action[slot, row]), reward=reward, next_obs=next_obs,
                      **self._extras(state, (slot, row)))
 
 
@@ -339,7 +353,7 @@ class ReplayBuffer:
         t = jnp.asarray(t, jnp.int32)
         step = t - n + 1 + jnp.arange(n, dtype=jnp.int32)
         slot = step % self.slots
-        return Batch(obs=_widened(state.obs[slot]), action=state.action[slot].astype(jnp.int32),
+        return Batch(obs=_widened(state.obs[slot]), action=self._actions(state.action[slot]),
                      reward=state.reward[slot], next_obs=_widened(self._next_obs(state, step)),
                      **self._extras(state, (slot,)))
 

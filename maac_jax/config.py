@@ -115,6 +115,10 @@ class MethodConfig:
         numbers (to choose shapes or branches); the others are sweepable
         (:mod:`maac_jax.sweep`): ``build`` must only compute with them, since
         in a sweep they are traced values.
+      continuous_actions: the method trains on environments with action
+        vectors (``envs_jax.protocol``'s ``continuous_actions``).
+      discrete_only: why it cannot, when that is in the method itself (COMA's
+        counterfactual baseline enumerates actions); empty: not built yet.
     """
 
     name: ClassVar[str] = ""
@@ -122,6 +126,8 @@ class MethodConfig:
     ignored_shared: ClassVar[frozenset] = frozenset()
     shared_defaults: ClassVar[dict] = {}
     auto_critic_hidden: ClassVar[bool] = False
+    continuous_actions: ClassVar[bool] = False
+    discrete_only: ClassVar[str] = ""
 
     def __post_init__(self):
         check_types(self)

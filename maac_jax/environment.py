@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import envs_jax
-from envs_jax.protocol import check_env
+from envs_jax.protocol import check_env, is_continuous
 
 
 def build_env(name: str, env_kwargs: dict, episode_length: int):
@@ -22,3 +22,15 @@ def make_env(config) -> envs_jax.TimeLimit:
     env = build_env(config.env, config.env_params, config.episode_length)
     check_env(env, f"environment {config.env!r}")
     return envs_jax.TimeLimit(env)
+
+
+def check_action_space(config, env) -> None:
+    """A one-line ``ValueError`` when ``config``'s method cannot act in ``env``'s action space.
+
+    Checked before anything is sized or built: a discrete-only method never
+    reads an environment's ``action_dims``, nor a continuous one its ``n_actions``.
+    """
+    method = type(config.method)
+    if is_continuous(env) and not method.continuous_actions:
+        why = method.discrete_only or "continuous actions are not implemented for it yet"
+        raise ValueError(f"method {method.name} cannot train on {config.env} with continuous actions: {why}")

@@ -35,10 +35,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.protocol import capabilities
+from envs_jax.protocol import capabilities, is_continuous
 from maac_jax.buffer import BufferState, ReplayBuffer, check_buffer_fits
 from maac_jax.config import TrainConfig
-from maac_jax.environment import make_env
+from maac_jax.environment import check_action_space, make_env
 from maac_jax.methods import Data, Learner, get_method
 from maac_jax.methods.base import zeros_like_shapes
 from maac_jax.methods.sizing import resolve_sizes
@@ -112,7 +112,7 @@ def environment_needs(env) -> dict[str, str]:
     needs = {}
     if can.ends_early:
         needs["early_ends"] = NEEDS["early_ends"]
-    if len(set(env.n_actions)) > 1:
+    if not is_continuous(env) and len(set(env.n_actions)) > 1:
         needs["action_counts"] = NEEDS["action_counts"]
     if can.avail_actions:
         needs["avail_actions"] = NEEDS["avail_actions"]
@@ -130,8 +130,9 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True,
     (``init(key, hypers)``; :mod:`maac_jax.sweep`); ``trainer.learner`` and
     ``trainer.act`` are then the config's values' learner.
     """
-    config = resolve_sizes(config)
     env = make_env(config)
+    check_action_space(config, env)
+    config = resolve_sizes(config)
     n_agents, obs_dim = env.n_agents, env.max_obs_dim
     if n_agents < 2:
         raise ValueError(f"the multi-agent methods need at least 2 agents, the environment has {n_agents}")
@@ -159,7 +160,8 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True,
     # An on-policy method keeps exactly the episode batch it learns from.
     steps = length if learner.on_policy else config.capacity // rollouts
     buffer = ReplayBuffer(steps, rollouts, n_agents, obs_dim, length, config.buffer_dtype, ends_early=early,
-                          n_avail=max(env.n_actions) if has_avail else 0)
+                          n_avail=max(env.n_actions) if has_avail else 0,
+                          action_size=max(env.action_dims) if is_continuous(env) else 0)
     episode_metrics = EPISODE_METRICS[:3 if wins else 2] if early else ()
     if check_memory:
         check_buffer_fits(buffer, n_seeds)

@@ -125,3 +125,33 @@ def test_buffer_started_late_only_samples_what_it_holds():
     assert set(steps) == {6, 7, 8}
     mean, _ = buf.reward_mean_std(state, 8, start=6)
     np.testing.assert_allclose(mean, np.concatenate(rew[6:9]).mean(0), rtol=1e-5)
+
+
+def test_continuous_action_vectors_are_stored_and_sampled_as_they_are():
+    """``action_size = U``: float32 ``[R, A, U]`` per step, sampled unrounded alongside their transitions."""
+    u = 3
+    buf = ReplayBuffer(capacity_steps=10, n_rollouts=R, n_agents=A, obs_dim=D, episode_length=T, action_size=u)
+    obs, nxt, _, rew = make_steps(13)
+    rng = np.random.default_rng(1)
+    act = [rng.uniform(-1, 1, (R, A, u)).astype(np.float32) for _ in range(13)]
+    state = buf.init()
+    chex.assert_shape(state.action, (11, R, A, u))
+    assert state.action.dtype == jnp.float32
+    add = jax.jit(buf.add)
+    for k in range(13):
+        state = add(state, k, obs[k], act[k], rew[k], nxt[k])
+    batch = jax.jit(buf.sample, static_argnums=(3, 4))(state, jax.random.PRNGKey(0), 12, 200, False)
+    chex.assert_shape(batch.action, (200, A, u))
+    assert batch.action.dtype == jnp.float32
+    steps = np.asarray(batch.obs[:, 0, 0]).astype(int)
+    rows = np.asarray(batch.obs[:, 0, 1]).astype(int)
+    for i in range(200):
+        np.testing.assert_array_equal(batch.action[i], act[steps[i]][rows[i]])
+    last = buf.last_steps(state, 12, 4)
+    chex.assert_shape(last.action, (4, R, A, u))
+    np.testing.assert_array_equal(last.action, np.stack(act[9:13]))
+    # memory: 4 bytes per action entry instead of one int8 per agent
+    assert buf.nbytes() == 11 * R * A * (4 * D + 4 + 4 * u) + (10 // T + 2) * R * A * D * 4
+    assert buf.resized(20).action_size == u
+    with pytest.raises(ValueError, match="no available-action masks"):
+        ReplayBuffer(10, R, A, D, T, action_size=u, n_avail=5)

@@ -24,6 +24,8 @@ from flax import struct
 
 from maac_jax.config import SHARED_FIELDS, MethodConfig, TrainConfig
 
+# COMA's and COMA+SAC's MethodConfig.discrete_only
+COUNTERFACTUAL_NEEDS_DISCRETE = "its counterfactual baseline sums over each agent's actions, which needs a finite set of them"
 EVERYTHING = frozenset({"early_ends", "action_counts", "avail_actions"})  # Learner.handles of a method that does it all
 
 

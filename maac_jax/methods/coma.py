@@ -22,7 +22,7 @@ from flax import struct
 
 from envs_jax.protocol import capabilities
 from maac_jax.config import MethodConfig, require
-from maac_jax.methods.base import EVERYTHING, Learner
+from maac_jax.methods.base import COUNTERFACTUAL_NEEDS_DISCRETE, EVERYTHING, Learner
 from maac_jax.methods.sac import check_critic_hidden
 from maac_jax.networks import Policies, _uniform_init, action_masks, masked
 from maac_jax.optim import global_norm, torch_clip_by_global_norm
@@ -59,6 +59,7 @@ class COMAConfig(MethodConfig):
                                 "normalize_rewards"})
     shared_defaults = dict(num_updates=1)
     auto_critic_hidden = True
+    discrete_only = COUNTERFACTUAL_NEEDS_DISCRETE
     pol_hidden_dim: int = 128
     critic_hidden_dim: int = 0
     pi_lr: float = 0.0005

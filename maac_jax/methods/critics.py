@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from maac_jax.methods.base import COUNTERFACTUAL_NEEDS_DISCRETE
 from maac_jax.methods.sac import CriticParts, SACConfig, make_sac_learner
 from maac_jax.networks import BN_EPS, StackedDense, leaky_relu
 
@@ -49,6 +50,7 @@ class COMASACConfig(SACConfig):
 
     name = "coma_sac"
     auto_critic_hidden = True
+    discrete_only = COUNTERFACTUAL_NEEDS_DISCRETE
     critic_hidden_dim: int = 0
 
 

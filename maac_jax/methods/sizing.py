@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from maac_jax.buffer import Batch
-from maac_jax.environment import make_env
+from maac_jax.environment import check_action_space, make_env
 from maac_jax.methods import get_method
 from maac_jax.methods.base import learner_param_counts
 from maac_jax.methods.maac import MAACConfig
@@ -74,6 +74,7 @@ def resolve_sizes(config):
     """``config`` with an automatic (0) ``critic_hidden_dim`` replaced by the matched size (else itself)."""
     m = config.method
     if m.auto_critic_hidden and m.critic_hidden_dim == 0:
+        check_action_space(config, make_env(config))  # before any sizing reads the action counts
         return config.replace(method=m.replace(critic_hidden_dim=matched_critic_hidden(config)))
     return config
 
