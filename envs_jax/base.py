@@ -203,6 +203,21 @@ class ParticleEnv:
         """``(obs, state, reward [A], done [A], info)`` after one step (never resets)."""
         return vectorised(self._step_impl)(key, state, actions, self._params(params))
 
+    def _check_actions(self, actions: jax.Array, nb: int) -> None:
+        """A ``ValueError`` naming the mismatch when ``actions`` (``[A, *b]`` / ``[A, U, *b]``, batch-last)
+        are not this mode's: integers in discrete mode, float vectors of ``max(action_dims)`` in
+        continuous mode.  Checked while tracing (shapes and dtypes are static)."""
+        a = self.n_agents
+        if self.continuous_actions:
+            width = max(self.action_dims)
+            if not jnp.issubdtype(actions.dtype, jnp.floating) or actions.ndim != 2 + nb \
+                    or actions.shape[:2] != (a, width):
+                raise ValueError(f"{self.name} (continuous=True) takes float action vectors [{a}, {width}], "
+                                 f"got {actions.dtype}{list(actions.shape[:actions.ndim - nb])}")
+        elif not jnp.issubdtype(actions.dtype, jnp.integer) or actions.ndim != 1 + nb or actions.shape[0] != a:
+            raise ValueError(f"{self.name} takes integer actions [{a}] (build it with continuous=True for "
+                             f"action vectors), got {actions.dtype}{list(actions.shape[:actions.ndim - nb])}")
+
     def _pad_obs(self, rows: list[jax.Array]) -> jax.Array:
         """Stacks per-group observation blocks ``[n, d, *b]`` into ``[A, max_d, *b]``."""
         width = self.max_obs_dim

@@ -74,6 +74,7 @@ class CooperativeNavigation(ParticleEnv):
     def _step_impl(self, key: jax.Array, state: CoopNavState, actions: jax.Array, params: core.WorldParams,
                    nb: int):
         del key  # deterministic
+        self._check_actions(actions, nb)
         n = self.n_agents
         pos, vel = core.physics_step(state.p_pos[:n], state.p_vel[:n], actions, self.agent_table, n, params)
         state = state.replace(p_pos=jnp.concatenate([pos, state.p_pos[n:]], axis=0),

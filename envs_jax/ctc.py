@@ -178,6 +178,7 @@ class CooperativeTreasureCollection(ParticleEnv):
         return self._observe(state, self._geometry(state)), state
 
     def _step_impl(self, key: jax.Array, state: CTCState, actions: jax.Array, params: core.WorldParams, nb: int):
+        self._check_actions(actions, nb)
         a = self.n_agents
         pos, vel = core.physics_step(
             state.p_pos[:a], state.p_vel[:a], actions, self.agent_table, a, params

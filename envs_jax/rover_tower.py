@@ -131,6 +131,7 @@ class RoverTower(ParticleEnv):
     def _step_impl(self, key: jax.Array, state: RoverTowerState, actions: jax.Array, params: core.WorldParams,
                    nb: int):
         del key  # deterministic
+        self._check_actions(actions, nb)
         p = self.n_pairs
         dtype = state.p_pos.dtype
         # Rovers have no contacts: action force and integration only.

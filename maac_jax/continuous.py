@@ -146,6 +146,7 @@ def noise_scale(episode, n_explore: int, init: float = 0.3, final: float = 0.0):
     return final + (init - final) * remaining
 
 
-def explore(action, x, scale, mask):
-    """The exploring action ``clip(action + scale * x, -1, 1)`` (zero padding)."""
-    return jnp.clip(action + scale * x, -1.0, 1.0) * jnp.asarray(mask, action.dtype)
+def explore(action, x, scale, mask=None):
+    """The exploring action ``clip(action + scale * x, -1, 1)`` (with ``mask [A, U]``: zero padding)."""
+    out = jnp.clip(action + scale * x, -1.0, 1.0)
+    return out if mask is None else out * jnp.asarray(mask, action.dtype)

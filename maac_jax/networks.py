@@ -63,6 +63,8 @@ class StackedDense(nn.Module):
       in_dims: per-agent count of real leading inputs; the kernel rows beyond
         it start at zero (padded inputs).  Defaults to all real.
       in_mask: explicit ``[A, in]`` mask of real inputs (overrides ``in_dims``).
+      kernel_bound: the kernel's init bound instead of ``1/sqrt(fan_in)`` (a tanh head's small
+        last layer, ``maddpg-pytorch``'s ``uniform(-3e-3, 3e-3)``); the bias keeps the fan-in bound.
     """
 
     features: int
@@ -70,6 +72,7 @@ class StackedDense(nn.Module):
     in_dims: Sequence[int] | None = None
     in_mask: np.ndarray | None = None
     use_bias: bool = True
+    kernel_bound: float | None = None
 
     @nn.compact
     def __call__(self, x):
@@ -81,7 +84,8 @@ class StackedDense(nn.Module):
         mask = self.in_mask
         if mask is None and self.in_dims is not None:
             mask = input_mask(self.in_dims, width)
-        kernel = self.param("kernel", _uniform_init(bound, mask), (n_agents, width, self.features))
+        k_bound = bound if self.kernel_bound is None else np.full(n_agents, self.kernel_bound)
+        kernel = self.param("kernel", _uniform_init(k_bound, mask), (n_agents, width, self.features))
         if len(parts) == 1:
             y = jnp.einsum("abi,aio->abo", parts[0], kernel)
         else:  # one product per part: a gradient wrt one part never forms the others' cotangents

@@ -61,6 +61,8 @@ class TrainState:
       n_updates: update iterations done.
       hypers: in a sweep (:mod:`maac_jax.sweep`), this member's values of the swept fields (name ->
         float32 scalar), from which the method's learner is built inside the program; ``None`` otherwise.
+      noise: the learner's per-rollout exploration state (``Learner.noise``: MADDPG's OU noise with
+        continuous actions), as of the last step; ``None`` for a method without one.
     """
 
     learner: Any
@@ -71,6 +73,7 @@ class TrainState:
     step: jax.Array
     n_updates: jax.Array
     hypers: Any = None
+    noise: Any = None
 
 
 class Trainer(NamedTuple):
@@ -103,7 +106,8 @@ EPISODE_METRICS = ("episodes_ended", "episode_length", "win_rate")
 # What a learner must declare in ``Learner.handles`` to run on an environment with ...
 NEEDS = dict(early_ends="episodes that end early (terminal steps)",
              action_counts="agents with different numbers of actions",
-             avail_actions="available-action masks")
+             avail_actions="available-action masks",
+             action_sizes="agents with action vectors of different sizes")
 
 
 def environment_needs(env) -> dict[str, str]:
@@ -112,7 +116,10 @@ def environment_needs(env) -> dict[str, str]:
     needs = {}
     if can.ends_early:
         needs["early_ends"] = NEEDS["early_ends"]
-    if not is_continuous(env) and len(set(env.n_actions)) > 1:
+    if is_continuous(env):
+        if len(set(env.action_dims)) > 1:
+            needs["action_sizes"] = NEEDS["action_sizes"]
+    elif len(set(env.n_actions)) > 1:
         needs["action_counts"] = NEEDS["action_counts"]
     if can.avail_actions:
         needs["avail_actions"] = NEEDS["avail_actions"]
@@ -174,7 +181,7 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True,
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, rollouts), env_params)
         return TrainState(learner=learner.init(k_learner_a, k_learner_b), buffer=buffer.init(), env_state=env_state,
                           obs=obs, key=k_run, step=jnp.zeros((), jnp.int32), n_updates=jnp.zeros((), jnp.int32),
-                          hypers=hypers)
+                          hypers=hypers, noise=None if learner.noise is None else learner.noise.init(rollouts))
 
     def update_iteration(state: TrainState, step_index, key, buffer_start=0):
         """One of the method's update iterations on the buffer as of environment step ``step_index``."""
@@ -203,8 +210,13 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True,
 
     def env_step(state: TrainState, step_index, buffer_start):
         key, k_act, k_env = jax.random.split(state.key, 3)
-        avail = dict(avail=state.env_state.avail) if has_avail else {}
-        actions = learner_of(state).act(state.learner, state.obs, k_act, True, step_index, **avail)
+        acting = dict(avail=state.env_state.avail) if has_avail else {}
+        if learner.noise is not None:  # (only then is the acting key split: other methods' streams stay)
+            k_act, k_noise = jax.random.split(k_act)
+            fresh = state.env_state.env_state.t == 0  # [R]: rollouts at an episode's first step
+            state = state.replace(noise=learner.noise.step(state.noise, k_noise, fresh))
+            acting["noise"] = state.noise
+        actions = learner_of(state).act(state.learner, state.obs, k_act, True, step_index, **acting)
         obs, env_state, reward, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, rollouts), state.env_state, actions, env_params)
         extras = {}

@@ -312,3 +312,124 @@ def random_params(shapes, dims, rng, scale=1.0, width=None):
 
     return {g: ({k: leaf(g, k, x.shape) for k, x in v.items()} if isinstance(v, dict) else leaf(g, None, v.shape))
             for g, v in shapes.items()}
+
+
+# ----------------------------------------------------------------------------
+# Continuous actions (squashed-Gaussian policies, one-Q critics, the K-sample baseline)
+
+
+def softplus(xp, x):
+    return xp.log1p(xp.exp(-xp.abs(x))) + xp.maximum(x, 0.0)
+
+
+def gaussian_parts(xp, out, d, u_max, min_std=1e-3):
+    """``(loc, std)`` ``[B, d]`` of one agent's policy output ``out [B, 2 U]`` (its own ``d`` entries)."""
+    return out[:, :d], softplus(xp, out[:, u_max:u_max + d]) + min_std
+
+
+def tanh_gaussian_log_prob(xp, loc, std, u):
+    """``sum_k log N(u_k; loc_k, std_k) - log(1 - tanh(u_k)^2)`` over an agent's entries, ``[B]``.
+
+    ``log(1 - tanh(u)^2) = -2 log cosh(u) = -2 (|u| + log(1 + exp(-2|u|)) - log 2)``, written so that
+    saturated draws (``tanh(u) = 1`` in float64) stay finite."""
+    log_n = -0.5 * ((u - loc) / std) ** 2 - xp.log(std) - 0.5 * math.log(2 * math.pi)
+    log_sech2 = -2.0 * (xp.abs(u) + xp.log1p(xp.exp(-2.0 * xp.abs(u))) - math.log(2.0))
+    return xp.sum(log_n - log_sech2, axis=1)
+
+
+def continuous_critic_forward(xp, p, obs, actions, dims, adims, heads, uniform=False):
+    """The continuous attention critic, ``q_i [B]`` per agent: agent ``i``'s head reads ``[e_i, x_i]``
+    (its own state-action encoding, where the discrete critic reads ``s_i``); ``actions [B, N, U]``
+    (agent ``i``'s first ``adims[i]`` entries are real)."""
+    n = len(dims)
+    width = obs.shape[-1]
+    hidden = p["key"].shape[1]
+    head_dim = hidden // heads
+    sa_enc, s_enc = [], []
+    for i, (d, ad) in enumerate(zip(dims, adims)):
+        o = obs[:, i, :d]
+        k_sa = p["sa_encoder"]["kernel"][i]
+        w_sa = xp.concatenate([k_sa[:d], k_sa[width:width + ad]], axis=0)
+        sa = bn_batch(xp, xp.concatenate([o, actions[:, i, :ad]], axis=1))
+        sa_enc.append(lrelu(xp, sa @ w_sa + p["sa_encoder"]["bias"][i]))
+        s = bn_batch(xp, o)
+        s_enc.append(lrelu(xp, s @ p["state_encoder"]["kernel"][i, :d] + p["state_encoder"]["bias"][i]))
+    qs = []
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        head_values = []
+        for h in range(heads):
+            sel = s_enc[i] @ p["selector"][h]
+            other_keys = xp.stack([sa_enc[j] @ p["key"][h] for j in others], axis=1)
+            lg = xp.sum(sel[:, None, :] * other_keys, axis=2)
+            w = xp.ones_like(lg) / (n - 1) if uniform else softmax(xp, lg / math.sqrt(head_dim))
+            vals = xp.stack([lrelu(xp, sa_enc[j] @ p["value"][h] + p["value_bias"][h]) for j in others], axis=1)
+            head_values.append(xp.sum(w[:, :, None] * vals, axis=1))
+        hq = lrelu(xp, xp.concatenate([sa_enc[i]] + head_values, axis=1) @ p["head_fc1"]["kernel"][i]
+                   + p["head_fc1"]["bias"][i])
+        qs.append((hq @ p["head_fc2"]["kernel"][i] + p["head_fc2"]["bias"][i])[:, 0])
+    return qs
+
+
+def replaced(xp, actions, i, a_i):
+    """``actions [B, N, U]`` with agent ``i``'s row replaced by ``a_i [B, U]``."""
+    return xp.stack([a_i if j == i else actions[:, j] for j in range(actions.shape[1])], axis=1)
+
+
+def continuous_critic_targets(xp, target_critic, target_policy, reward, next_obs, eps, dims, adims, heads, gamma,
+                              reward_scale):
+    """``y_i = r_i + gamma Qbar_i(o', a') - log pibar_i(a'_i) / reward_scale``, ``a' = tanh(loc + std eps)``
+    from the target policies (training mode); ``eps [B, N, U]`` the standard normal draws."""
+    u_max = eps.shape[-1]
+    outs = policy_logits(xp, target_policy, next_obs, dims)
+    acts, log_pis = [], []
+    for i, ad in enumerate(adims):
+        loc, std = gaussian_parts(xp, outs[i], ad, u_max)
+        u = loc + std * eps[:, i, :ad]
+        a = xp.tanh(u)
+        acts.append(xp.concatenate([a, xp.zeros((a.shape[0], u_max - ad))], axis=1))
+        log_pis.append(tanh_gaussian_log_prob(xp, loc, std, u))
+    next_q = continuous_critic_forward(xp, target_critic, next_obs, xp.stack(acts, axis=1), dims, adims, heads)
+    return [reward[:, i] + gamma * next_q[i] - log_pis[i] / reward_scale for i in range(len(dims))]
+
+
+def continuous_policy_losses(xp, policy, policy_values, critic, obs, eps, eps_samples, dims, adims, heads,
+                             reward_scale, policy_reg, stop_gradient=lambda x: x):
+    """Per-agent policy losses with continuous actions (a list).
+
+    All agents' actions ``a = tanh(loc + std eps)`` from the current policies (training mode); the
+    baseline ``b_i = mean_k Q_i(o, (tanh(loc_i + std_i eps_samples[k, :, i]), a_-i))``, each term a
+    whole critic evaluation with agent ``i``'s action replaced; ``log pi_i`` at the drawn pre-tanh
+    action held fixed (the score function); ``mean(log pi_i sg(log pi_i / reward_scale - (Q_i -
+    b_i))) + policy_reg * mean(own outputs^2)`` (``loc`` and raw-scale entries of the agent's own
+    sizes).  The critic is a constant (numpy weights), and so is everything computed from the draws
+    (``policy_values``: the policy weights as float64 numpy, for the actions and the baseline;
+    ``policy``: the same weights in ``xp``, differentiated through ``log pi_i`` and the regulariser).
+    """
+    u_max = eps.shape[-1]
+    outs = policy_logits(xp, policy, obs, dims)
+    outs_c = policy_logits(np, policy_values, np.asarray(obs, np.float64), dims)
+    pads = lambda a, ad: np.concatenate([a, np.zeros((a.shape[0], u_max - ad))], axis=1)  # noqa: E731
+    drawn_u, drawn_a = [], []
+    for i, ad in enumerate(adims):
+        loc, std = gaussian_parts(np, outs_c[i], ad, u_max)
+        u = loc + std * eps[:, i, :ad]
+        drawn_u.append(u)
+        drawn_a.append(pads(np.tanh(u), ad))
+    actions = np.stack(drawn_a, axis=1)
+    q = continuous_critic_forward(np, critic, obs, actions, dims, adims, heads)
+    losses = []
+    for i, ad in enumerate(adims):
+        loc_c, std_c = gaussian_parts(np, outs_c[i], ad, u_max)
+        samples = []
+        for k in range(eps_samples.shape[0]):
+            a_k = pads(np.tanh(loc_c + std_c * eps_samples[k, :, i, :ad]), ad)
+            samples.append(continuous_critic_forward(np, critic, obs, replaced(np, actions, i, a_k), dims, adims,
+                                                     heads)[i])
+        baseline = np.mean(samples, axis=0)
+        loc, std = gaussian_parts(xp, outs[i], ad, u_max)
+        log_pi = tanh_gaussian_log_prob(xp, loc, std, drawn_u[i])
+        signal = stop_gradient(log_pi / reward_scale - (q[i] - baseline))
+        own = xp.concatenate([outs[i][:, :ad], outs[i][:, u_max:u_max + ad]], axis=1)
+        losses.append(xp.mean(log_pi * signal) + policy_reg * xp.mean(own ** 2))
+    return losses

@@ -80,15 +80,17 @@ def to64(tree):
     return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
 
 
-def mlp(xp, p, a, x, rows):
+def mlp(xp, p, a, x, rows, tanh=False):
     """maddpg-pytorch's MLPNetwork of agent ``a`` in training mode on ``x [B, w]``; ``rows`` are the
-    positions of ``x``'s columns in the (padded) input of the stacked weights."""
+    positions of ``x``'s columns in the (padded) input of the stacked weights.  ``tanh``: the continuous
+    policy's output function."""
     mean = xp.mean(x, axis=0)
     var = xp.mean((x - mean) ** 2, axis=0)
     h = (x - mean) / xp.sqrt(var + EPS) * p["input_norm"]["scale"][a][rows] + p["input_norm"]["bias"][a][rows]
     h = xp.maximum(h @ p["fc1"]["kernel"][a][rows] + p["fc1"]["bias"][a], 0.0)
     h = xp.maximum(h @ p["fc2"]["kernel"][a] + p["fc2"]["bias"][a], 0.0)
-    return h @ p["fc3"]["kernel"][a] + p["fc3"]["bias"][a]
+    out = h @ p["fc3"]["kernel"][a] + p["fc3"]["bias"][a]
+    return xp.tanh(out) if tanh else out
 
 
 def greedy(z):
@@ -109,15 +111,24 @@ def critic_in(centralised, i, obs, acts):
     return [obs[:, i, :DIMS[i]], acts[i]], np.r_[0:DIMS[i], width:width + U]
 
 
-def loop_critic_loss(xp, cp, tcp, tpp, batch, i, centralised, gamma):
+def stored_action(batch, j, continuous):
+    """Agent ``j``'s buffer action as the critic reads it: one-hot, or the action vector itself."""
+    if continuous:
+        return np.asarray(batch.action, np.float64)[:, j]
+    return np.eye(U)[np.asarray(batch.action)[:, j]]
+
+
+def loop_critic_loss(xp, cp, tcp, tpp, batch, i, centralised, gamma, continuous=False):
+    """Continuous: the target actions are the target policies' tanh outputs (no noise, no clamp)."""
     n = len(DIMS)
     nobs = np.asarray(batch.next_obs, np.float64)
-    tgt = [greedy(mlp(np, tpp, j, nobs[:, j, :DIMS[j]], slice(DIMS[j]))) for j in range(n)]
+    tgt = [mlp(np, tpp, j, nobs[:, j, :DIMS[j]], slice(DIMS[j]), tanh=continuous) for j in range(n)]
+    tgt = tgt if continuous else [greedy(t) for t in tgt]
     parts, rows = critic_in(centralised, i, nobs, tgt)
     next_q = mlp(np, tcp, i, np.concatenate(parts, axis=1), rows)[:, 0]
     y = np.asarray(batch.reward, np.float64)[:, i] + gamma * next_q
     obs = np.asarray(batch.obs, np.float64)
-    acts = [np.eye(U)[np.asarray(batch.action)[:, j]] for j in range(n)]
+    acts = [stored_action(batch, j, continuous) for j in range(n)]
     parts, rows = critic_in(centralised, i, obs, acts)
     q = mlp(xp, cp, i, xp.concatenate(parts, axis=1), rows)[:, 0]
     total = 0.0
@@ -126,23 +137,30 @@ def loop_critic_loss(xp, cp, tcp, tpp, batch, i, centralised, gamma):
     return total / B
 
 
-def loop_policy_loss(xp, pp, cp, batch, gumbel, i, centralised, rule, temperature, reg, stop_gradient):
+def loop_policy_loss(xp, pp, cp, batch, gumbel, i, centralised, rule, temperature, reg, stop_gradient,
+                     continuous=False):
+    """Continuous: agent ``i``'s action is its policy's tanh output (the pathwise gradient; ``gumbel``
+    unused), the others' (``current``) their policies' outputs, the regulariser on the action."""
     n = len(DIMS)
     obs = np.asarray(batch.obs, np.float64)
-    logits = mlp(xp, pp, i, obs[:, i, :DIMS[i]], slice(DIMS[i]))
-    z = (logits + gumbel) / temperature
-    ez = xp.exp(z - xp.max(z, axis=1, keepdims=True))
-    soft = ez / xp.sum(ez, axis=1, keepdims=True)
-    own = greedy(stop_gradient(soft)) - stop_gradient(soft) + soft
+    logits = mlp(xp, pp, i, obs[:, i, :DIMS[i]], slice(DIMS[i]), tanh=continuous)
+    if continuous:
+        own = logits
+    else:
+        z = (logits + gumbel) / temperature
+        ez = xp.exp(z - xp.max(z, axis=1, keepdims=True))
+        soft = ez / xp.sum(ez, axis=1, keepdims=True)
+        own = greedy(stop_gradient(soft)) - stop_gradient(soft) + soft
     acts = []
     for j in range(n):
         if j == i:
             acts.append(own)
         elif rule == "current":
-            acts.append(greedy(mlp(np, to64(jax.lax.stop_gradient(pp)) if xp is jnp else pp, j,
-                                   obs[:, j, :DIMS[j]], slice(DIMS[j]))))
+            out = mlp(np, to64(jax.lax.stop_gradient(pp)) if xp is jnp else pp, j, obs[:, j, :DIMS[j]],
+                      slice(DIMS[j]), tanh=continuous)
+            acts.append(out if continuous else greedy(out))
         else:
-            acts.append(np.eye(U)[np.asarray(batch.action)[:, j]])
+            acts.append(stored_action(batch, j, continuous))
     parts, rows = critic_in(centralised, i, obs, acts)
     q = mlp(xp, cp, i, xp.concatenate(parts, axis=1), rows)[:, 0]
     return -xp.mean(q) + reg * xp.mean(logits ** 2)

@@ -183,8 +183,9 @@ def adam_step(params, grads, opt, i, lr):
     return set_slice(params, new_i, i), (count, set_slice(mu, m, i), set_slice(nu, v, i))
 
 
-def loop_update(cfg, method, s, batches, gumbels):
-    """maddpg-pytorch's iteration: agent after agent critic then policy, then the soft target updates."""
+def loop_update(cfg, method, s, batches, gumbels, continuous=False):
+    """maddpg-pytorch's iteration: agent after agent critic then policy, then the soft target updates
+    (``continuous``: its continuous mode, ``test_maddpg``'s transcription with ``continuous=True``)."""
     centralised, rule = method == "maddpg", (cfg.other_actions if method == "maddpg" else "buffer")
     f = learner_of(s)
     pp, cp = numpy_tree(f.policy_params), numpy_tree(f.critic_params)
@@ -192,23 +193,28 @@ def loop_update(cfg, method, s, batches, gumbels):
     popt, copt = [(np.array(a.count), numpy_tree(a.mu), numpy_tree(a.nu))
                   for a in (adam_of(f.policy_opt), adam_of(f.critic_opt))]
     stats = {k: numpy_tree(getattr(f, k)["input_norm"]) for k in ("policy_stats", "target_policy_stats")}
-    m = {k: [] for k in ("critic_loss", "critic_grad_norm", "policy_loss", "policy_grad_norm", "entropy")}
+    spread = "action_rms" if continuous else "entropy"
+    m = {k: [] for k in ("critic_loss", "critic_grad_norm", "policy_loss", "policy_grad_norm", spread)}
     for i in range(A):
         b, g = batches[i], np.asarray(gumbels[i], np.float64)
         # critic i: target from the (fixed) target networks, one clipped Adam step of its own optimiser
-        m["critic_loss"].append(loop_critic_loss(np, cp, tcp, tpp, b, i, centralised, cfg.gamma))
-        grad = jax.grad(lambda p: loop_critic_loss(jnp, p, tcp, tpp, b, i, centralised, cfg.gamma))(
+        m["critic_loss"].append(loop_critic_loss(np, cp, tcp, tpp, b, i, centralised, cfg.gamma, continuous))
+        grad = jax.grad(lambda p: loop_critic_loss(jnp, p, tcp, tpp, b, i, centralised, cfg.gamma, continuous))(
             jax.tree.map(jnp.asarray, cp))
         grad, norm = L.torch_clip(agent_slice(grad, i), cfg.critic_clip)
         m["critic_grad_norm"].append(norm)
         cp, copt = adam_step(cp, grad, copt, i, cfg.q_lr)
         # policy i: through the critic just updated, the others' policies as they are now
         args = (b, g, i, centralised, rule, cfg.gumbel_temperature, cfg.policy_reg)
-        m["policy_loss"].append(loop_policy_loss(np, pp, cp, *args, stop_gradient=lambda x: x))
-        logits = mlp(np, pp, i, np.asarray(b.obs)[:, i, :DIMS[i]], slice(DIMS[i]))
-        p = L.softmax(np, logits)
-        m["entropy"].append(-np.mean(np.sum(p * np.log(p), axis=1)))
-        grad = jax.grad(lambda q: loop_policy_loss(jnp, q, cp, *args, stop_gradient=jax.lax.stop_gradient))(
+        m["policy_loss"].append(loop_policy_loss(np, pp, cp, *args, stop_gradient=lambda x: x, continuous=continuous))
+        out = mlp(np, pp, i, np.asarray(b.obs)[:, i, :DIMS[i]], slice(DIMS[i]), tanh=continuous)
+        if continuous:
+            m[spread].append(np.sqrt(np.mean(out ** 2)))
+        else:
+            p = L.softmax(np, out)
+            m[spread].append(-np.mean(np.sum(p * np.log(p), axis=1)))
+        grad = jax.grad(lambda q: loop_policy_loss(jnp, q, cp, *args, stop_gradient=jax.lax.stop_gradient,
+                                                   continuous=continuous))(
             jax.tree.map(jnp.asarray, pp))
         grad, norm = L.torch_clip(agent_slice(grad, i), cfg.policy_clip)
         m["policy_grad_norm"].append(norm)

@@ -96,6 +96,10 @@ class Learner(NamedTuple):
         optimiser states excluded), for parameter counts.
       on_policy: updates run on the episode batch just collected (once per batch, at its end), not on
         the replay schedule; the buffer then holds exactly one episode batch.
+      noise: an exploration process with a state per rollout (:class:`Exploration`; MADDPG's and DDPG's
+        Ornstein-Uhlenbeck noise with continuous actions), or ``None``.  The trainer carries its state in
+        ``TrainState.noise``, advances it before every exploring step and passes it as ``act(...,
+        noise=)``.
       handles: what the method supports beyond the paper's tasks (:data:`maac_jax.train.NEEDS`):
         ``early_ends`` (terminal flags in every target), ``action_counts`` (agents with fewer actions
         than the largest count, masked), ``avail_actions`` (``act(..., avail=mask [..., A, U])`` and
@@ -112,6 +116,20 @@ class Learner(NamedTuple):
     parameters: Callable
     on_policy: bool = False
     handles: frozenset = frozenset()
+    noise: Any = None
+
+
+class Exploration(NamedTuple):
+    """A per-rollout exploration process (``Learner.noise``).
+
+    Attributes:
+      init: ``(n_rollouts) -> state``, the state of every rollout (a pytree with a leading ``R`` axis).
+      step: ``(state, key, fresh [R] bool) -> state``: the state the coming step acts with; ``fresh``
+        marks rollouts at the first step of an episode (their process restarts first).
+    """
+
+    init: Callable
+    step: Callable
 
 
 @dataclasses.dataclass(frozen=True)

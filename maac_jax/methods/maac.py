@@ -18,9 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax.protocol import action_sizes, is_continuous
 from maac_jax.config import require
 from maac_jax.methods.sac import CriticParts, SACConfig, make_sac_learner
-from maac_jax.networks import AgentBatchNorm, StackedDense, _uniform_init, input_mask, leaky_relu
+from maac_jax.networks import AgentBatchNorm, StackedDense, _uniform_init, batch_norm, input_mask, leaky_relu
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +35,7 @@ class MAACConfig(SACConfig):
     """
 
     name = "maac"
+    continuous_actions = True
     attend_heads: int = 4
     attend_reg: float = 1e-3
     uniform_attention: bool = False
@@ -55,6 +57,7 @@ class MAACUniformConfig(SACConfig):
     """
 
     name = "maac_uniform"
+    continuous_actions = True
     attend_heads: int = 4
     attend_reg: float = 1e-3
 
@@ -85,6 +88,21 @@ class AttentionCritic(nn.Module):
     ``[B, A, U]``.  Returns ``(q [B, A], all_q [B, A, U], attention)`` where
     ``attention`` holds ``logits`` (unscaled, ``[B, H, A, A]``) and ``weights``
     (``[B, H, A, A]``, zero on the diagonal).
+
+    **Continuous actions** (``continuous``, ``n_actions`` the largest action
+    size, ``action_dims`` each agent's): ``actions [B, A, U]`` are action
+    vectors, and agent ``i``'s critic reads its own encoding ``e_i`` (of
+    ``o_i`` and ``a_i``) where the discrete one reads ``s_i``: ``Q_i = W_2
+    LReLU(W_1 [e_i, x_i])``, one value.  The selector stays ``W_q s_i``
+    (observation only) and ``x_i`` reads only the other agents' encodings, so
+    ``x_i`` does not depend on ``a_i``: ``own_samples [K, B, A, U]`` (each
+    agent's own alternative actions) gives ``sample_q [K, B, A]``, ``Q_i`` with
+    ``a_i`` replaced by sample ``k`` and everything else as given, at the cost
+    of ``K`` own encodings and heads, not ``K`` critics.  Each sample's batch
+    norm uses that sample's batch statistics, exactly as ``K`` calls of the
+    critic on the replaced batches would (the critic's batch norms always
+    use the batch's statistics).  Returns ``(q [B, A], sample_q or None,
+    attention)``.
     """
 
     obs_dims: Sequence[int]
@@ -92,29 +110,37 @@ class AttentionCritic(nn.Module):
     hidden_dim: int = 128
     attend_heads: int = 4
     uniform_attention: bool = False
+    continuous: bool = False
+    action_dims: Sequence[int] | None = None
 
     @nn.compact
-    def __call__(self, obs, actions):
+    def __call__(self, obs, actions, own_samples=None):
         n_agents, width = obs.shape[-2], obs.shape[-1]
         if n_agents < 2:
             raise ValueError("the attention critic needs at least 2 agents")
         if self.hidden_dim % self.attend_heads:
             raise ValueError(f"attend_heads ({self.attend_heads}) must divide hidden_dim ({self.hidden_dim})")
         u = self.n_actions
-        if actions.ndim == obs.ndim - 1:
+        if self.continuous:
+            onehot, int_actions = actions, None
+            a_dims = np.asarray(self.action_dims if self.action_dims is not None else (u,) * n_agents)
+        elif actions.ndim == obs.ndim - 1:
             int_actions = actions
             onehot = jax.nn.one_hot(actions, u, dtype=obs.dtype)
+            a_dims = np.full(n_agents, u)
         else:
             onehot = actions
             int_actions = jnp.argmax(actions, axis=-1)
+            a_dims = np.full(n_agents, u)
         dims = np.asarray(self.obs_dims)
         head_dim = self.hidden_dim // self.attend_heads
 
         obs_t = jnp.swapaxes(obs, 0, 1)  # agent-major [A, B, D]
         sa_in = jnp.concatenate([obs_t, jnp.swapaxes(onehot, 0, 1)], axis=-1)
         sa_in = AgentBatchNorm(track_running_stats=False, name="sa_norm")(sa_in, True)
-        sa_mask = np.concatenate([input_mask(dims, width), np.ones((n_agents, u), np.float32)], axis=1)
-        e = leaky_relu(StackedDense(self.hidden_dim, fan_in=dims + u, in_mask=sa_mask, name="sa_encoder")(sa_in))
+        sa_mask = np.concatenate([input_mask(dims, width), input_mask(a_dims, u)], axis=1)
+        sa_encoder = StackedDense(self.hidden_dim, fan_in=dims + a_dims, in_mask=sa_mask, name="sa_encoder")
+        e = leaky_relu(sa_encoder(sa_in))
         s_in = AgentBatchNorm(track_running_stats=False, name="state_norm")(obs_t, True)
         s = leaky_relu(StackedDense(self.hidden_dim, fan_in=dims, in_dims=dims, name="state_encoder")(s_in))
 
@@ -146,10 +172,25 @@ class AttentionCritic(nn.Module):
         attended = jnp.einsum("bnij,bnjk->bnik", weights, values)  # [B, H, A, K]
         x = attended.transpose(2, 0, 1, 3).reshape(n_agents, n_batch, hid)  # heads concatenated
 
-        h = leaky_relu(StackedDense(self.hidden_dim, name="head_fc1")(jnp.concatenate([s, x], axis=-1)))
-        all_q = jnp.swapaxes(StackedDense(u, name="head_fc2")(h), 0, 1)  # [B, A, U]
+        attention = dict(logits=logits, weights=weights)
+        head_fc1 = StackedDense(self.hidden_dim, name="head_fc1")
+        head_fc2 = StackedDense(1 if self.continuous else u, name="head_fc2")
+        if self.continuous:
+            q = jnp.swapaxes(head_fc2(leaky_relu(head_fc1(jnp.concatenate([e, x], axis=-1))))[..., 0], 0, 1)
+            if own_samples is None:
+                return q, None, attention
+            k = own_samples.shape[0]
+            own = jnp.concatenate([jnp.broadcast_to(obs_t[:, None], (n_agents, k) + obs_t.shape[1:]),
+                                   jnp.moveaxis(own_samples, 2, 0)], axis=-1)  # [A, K, B, D + U]
+            own = batch_norm(own, jnp.mean(own, axis=2, keepdims=True), jnp.var(own, axis=2, keepdims=True))
+            e_k = leaky_relu(sa_encoder(own.reshape(n_agents, k * n_batch, -1)))
+            x_k = jnp.broadcast_to(x[:, None], (n_agents, k) + x.shape[1:]).reshape(n_agents, k * n_batch, hid)
+            q_k = head_fc2(leaky_relu(head_fc1(jnp.concatenate([e_k, x_k], axis=-1))))[..., 0]
+            return q, jnp.moveaxis(q_k.reshape(n_agents, k, n_batch), 0, 2), attention  # [K, B, A]
+        h = leaky_relu(head_fc1(jnp.concatenate([s, x], axis=-1)))
+        all_q = jnp.swapaxes(head_fc2(h), 0, 1)  # [B, A, U]
         q = jnp.take_along_axis(all_q, int_actions[..., None], axis=-1)[..., 0]
-        return q, all_q, dict(logits=logits, weights=weights)
+        return q, all_q, attention
 
 
 # Parameter groups whose gradients the reference divides by the number of
@@ -186,8 +227,10 @@ def attention_regulariser(attend_reg: float):
 def attention_critic(config, env, uniform: bool) -> CriticParts:
     m = config.method
     regulariser, metrics = attention_regulariser(m.attend_reg)
-    module = AttentionCritic(obs_dims=tuple(env.obs_dims), n_actions=max(env.n_actions),
-                             hidden_dim=m.critic_hidden_dim, attend_heads=m.attend_heads, uniform_attention=uniform)
+    continuous = is_continuous(env)
+    module = AttentionCritic(obs_dims=tuple(env.obs_dims), n_actions=max(action_sizes(env)),
+                             hidden_dim=m.critic_hidden_dim, attend_heads=m.attend_heads, uniform_attention=uniform,
+                             continuous=continuous, action_dims=tuple(env.action_dims) if continuous else None)
     return CriticParts(module, SHARED_CRITIC_PARAMS, regulariser, metrics, ("attention_entropy",))
 
 

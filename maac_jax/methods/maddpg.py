@@ -1,8 +1,14 @@
-"""MADDPG (Discrete) and DDPG (Discrete), as the MAAC authors' ``maddpg-pytorch`` runs them.
+"""MADDPG and DDPG, discrete and continuous, as the MAAC authors' ``maddpg-pytorch`` runs them.
 
 Per-agent MLP policies and critics (input batch norm with affine weights),
 straight-through Gumbel-Softmax policy gradients, agents updated in order,
-one Adam optimiser per network.  ``maddpg``'s critic reads every agent's
+one Adam optimiser per network.  With continuous actions (an environment
+with ``continuous_actions``; the code's default mode) the policies are
+deterministic ``tanh`` heads (last layer ``uniform(+-3e-3)``), the critics
+read the action vectors, the target actions are the target policies'
+outputs, the policy gradient is the pathwise one through ``tanh``, the
+regulariser is on the action instead of the logits, and exploration is the
+code's Ornstein-Uhlenbeck noise, annealed (:mod:`maac_jax.continuous`).  ``maddpg``'s critic reads every agent's
 observation and action, ``ddpg``'s its own.  What the code computes, the
 sequential order and how it is batched, and the departures from the
 reference: ``docs/methods.md``.  Shapes: ``B`` batch, ``A`` agents, ``D``
@@ -20,8 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from envs_jax.protocol import action_sizes, is_continuous
 from maac_jax.config import MethodConfig, require
-from maac_jax.methods.base import EVERYTHING, ActorCriticState, Learner
+from maac_jax.continuous import explore as explore_action
+from maac_jax.continuous import noise_scale, ou_reset, ou_step
+from maac_jax.methods.base import EVERYTHING, ActorCriticState, Exploration, Learner
 from maac_jax.methods.critics import true_entries
 from maac_jax.methods.sac import NO_MASKS, check_critic_hidden
 from maac_jax.networks import (BN_MOMENTUM, ActionMasks, StackedDense, action_masks, batch_norm, input_mask,
@@ -45,7 +54,11 @@ class DDPGConfig(MethodConfig):
       critic_clip: per-critic gradient norm clip (each agent's critic is
         clipped on its own).
       gumbel_temperature: Gumbel-Softmax temperature of the straight-through
-        policy gradient.
+        policy gradient (discrete actions).
+      n_exploration_episodes / init_noise_scale / final_noise_scale: continuous
+        actions: the OU noise's scale falls linearly from ``init`` to
+        ``final`` over this many episodes (counted over all rollouts, the
+        code's ``ep_i``), then stays at ``final``.
     """
 
     name = "ddpg"
@@ -61,12 +74,16 @@ class DDPGConfig(MethodConfig):
     policy_clip: float = 0.5
     critic_clip: float = 0.5
     gumbel_temperature: float = 1.0
+    n_exploration_episodes: int = 25000
+    init_noise_scale: float = 0.3
+    final_noise_scale: float = 0.0
+    continuous_actions = True
 
     def validate(self) -> None:
-        require(self, ">=1", "pol_hidden_dim")
+        require(self, ">=1", "pol_hidden_dim", "n_exploration_episodes")
         check_critic_hidden(self)
         require(self, ">0", "pi_lr", "q_lr", "policy_clip", "critic_clip", "gumbel_temperature")
-        require(self, ">=0", "policy_reg")
+        require(self, ">=0", "policy_reg", "init_noise_scale", "final_noise_scale")
         require(self, "(0,1]", "tau")
         require(self, "[0,1]", "gamma")
 
@@ -92,6 +109,7 @@ class MADDPGConfig(DDPGConfig):
 
 
 GUMBEL_EPS = 1e-20  # the code's sample_gumbel eps
+TANH_HEAD_BOUND = 3e-3  # the code's continuous policies: fc3.weight.data.uniform_(-3e-3, 3e-3)
 
 
 class AffineBatchNorm(nn.Module):
@@ -141,13 +159,15 @@ class AffineBatchNorm(nn.Module):
 
 
 class StackedMLP(nn.Module):
-    """One ``MLPNetwork`` per agent: ``BN(affine) -> fc1 -> ReLU -> fc2 -> ReLU -> fc3``.
+    """One ``MLPNetwork`` per agent: ``BN(affine) -> fc1 -> ReLU -> fc2 -> ReLU -> fc3`` (``-> tanh``).
 
     Call with ``x [A, B, W]`` (``agent_axis=0``) or ``[B, A, W]``
     (``agent_axis=1``) and ``train``; returns ``[A, B, out_dim]`` (or
     ``[B, A, out_dim]``).  ``fan_in`` / ``in_mask`` only shape the init (see
     :class:`~maac_jax.networks.StackedDense`), so a module without them
-    applies to any agent's slice of the weights.
+    applies to any agent's slice of the weights.  ``tanh_out``: the code's
+    continuous policy (``constrain_out`` without ``discrete_action``): fc3's
+    kernel starts in ``+-3e-3`` and the output is ``tanh``.
     """
 
     hidden_dim: int
@@ -156,6 +176,7 @@ class StackedMLP(nn.Module):
     in_mask: np.ndarray | None = None
     track_running_stats: bool = True
     agent_axis: int = 0
+    tanh_out: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool = False):
@@ -164,7 +185,9 @@ class StackedMLP(nn.Module):
         x = AffineBatchNorm(self.track_running_stats, name="input_norm")(x, train)
         x = nn.relu(StackedDense(self.hidden_dim, fan_in=self.fan_in, in_mask=self.in_mask, name="fc1")(x))
         x = nn.relu(StackedDense(self.hidden_dim, name="fc2")(x))
-        y = StackedDense(self.out_dim, name="fc3")(x)
+        y = StackedDense(self.out_dim, kernel_bound=TANH_HEAD_BOUND if self.tanh_out else None, name="fc3")(x)
+        if self.tanh_out:
+            y = jnp.tanh(y)
         return jnp.swapaxes(y, 0, 1) if self.agent_axis == 1 else y
 
 
@@ -198,6 +221,9 @@ class Networks(NamedTuple):
       one_policy / one_critic: the same on one agent's weights (leading axis 1), agent-major ``[1, B, .]``.
       centralised: ``maddpg`` (all observations and actions) or ``ddpg`` (own only).
       obs_dims: true observation sizes.
+
+    With continuous actions the policies' outputs are the actions (``tanh``)
+    and every ``onehot`` below is an action vector ``[..., A, U]``.
     """
 
     policy: Any
@@ -249,10 +275,13 @@ class Networks(NamedTuple):
         return jnp.swapaxes(q[..., 0], 0, 1)
 
 
-def make_networks(config, obs_dims: Sequence[int], n_actions: int, centralised: bool) -> Networks:
+def make_networks(config, obs_dims: Sequence[int], n_actions: int, centralised: bool,
+                  continuous: bool = False) -> Networks:
+    """``n_actions``: the action count ``U`` (continuous: the action size)."""
     dims = tuple(int(d) for d in obs_dims)
     n_agents, width = len(dims), max(dims)
-    policy = StackedMLP(config.pol_hidden_dim, n_actions, fan_in=dims, in_mask=input_mask(dims, width), agent_axis=1)
+    policy = StackedMLP(config.pol_hidden_dim, n_actions, fan_in=dims, in_mask=input_mask(dims, width), agent_axis=1,
+                        tanh_out=continuous)
     if centralised:
         fan_in = np.full(n_agents, sum(dims) + n_agents * n_actions)
         mask = None
@@ -261,7 +290,8 @@ def make_networks(config, obs_dims: Sequence[int], n_actions: int, centralised: 
         mask = np.concatenate([input_mask(dims, width), np.ones((n_agents, n_actions), np.float32)], axis=1)
     critic = StackedMLP(config.critic_hidden_dim, 1, fan_in=tuple(int(f) for f in fan_in), in_mask=mask,
                         track_running_stats=False)
-    return Networks(policy=policy, critic=critic, one_policy=StackedMLP(config.pol_hidden_dim, n_actions),
+    return Networks(policy=policy, critic=critic,
+                    one_policy=StackedMLP(config.pol_hidden_dim, n_actions, tanh_out=continuous),
                     one_critic=StackedMLP(config.critic_hidden_dim, 1, track_running_stats=False),
                     centralised=centralised, obs_dims=dims)
 
@@ -276,6 +306,30 @@ def put(tree, part, i):
     return jax.tree.map(lambda x, p: jax.lax.dynamic_update_slice_in_dim(x, p, i, axis=0), tree, part)
 
 
+class ActionForm(NamedTuple):
+    """How the policies' outputs become the actions a critic reads, discrete or continuous.
+
+    - ``greedy(out)``: the deterministic action (discrete: the one-hot of the greedy action;
+      continuous: the ``tanh`` output itself);
+    - ``pathwise(out, gumbel)``: the action of the policy gradient (discrete: the straight-through
+      Gumbel-Softmax sample; continuous: the output, differentiated through ``tanh``);
+    - ``stored(action, dtype)``: a buffer's actions as critic input (discrete: one-hot; continuous: as they are).
+    """
+
+    greedy: Any
+    pathwise: Any
+    stored: Any
+
+
+def action_form(continuous: bool, n_actions: int, temperature) -> ActionForm:
+    if continuous:
+        return ActionForm(greedy=lambda out: out, pathwise=lambda out, gumbel: out,
+                          stored=lambda action, dtype: action.astype(dtype))
+    return ActionForm(greedy=onehot_from_logits,
+                      pathwise=lambda logits, gumbel: gumbel_straight_through(logits, gumbel, temperature),
+                      stored=lambda action, dtype: jax.nn.one_hot(action, n_actions, dtype=dtype))
+
+
 class Losses(NamedTuple):
     target_actions: Any
     critic_loss: Any
@@ -288,7 +342,8 @@ def agent_slice(mask, i):
     return None if mask is None else jax.lax.dynamic_index_in_dim(mask, i, axis=mask.ndim - 2, keepdims=False)
 
 
-def make_losses(config, nets: Networks, other_actions: str = "current", masks: ActionMasks = NO_MASKS) -> Losses:
+def make_losses(config, nets: Networks, other_actions: str = "current", masks: ActionMasks = NO_MASKS,
+                continuous: bool = False) -> Losses:
     """Agent ``i``'s pieces of an update iteration, as pure functions (``i`` may be traced).
 
     - ``target_actions(target_policy_params, target_policy_stats, next_obs [B, A, D], i)``
@@ -307,9 +362,12 @@ def make_losses(config, nets: Networks, other_actions: str = "current", masks: A
     available actions (``target_actions(..., next_avail=)``, the batch's
     ``avail``) and the logit regulariser averages agent ``i``'s own actions;
     a batch with ``terminal`` flags does not bootstrap past a terminal step.
+    ``continuous``: the outputs are actions (:class:`ActionForm`; ``onehot``
+    above is then an action vector and ``gumbel`` unused).
     """
     n_actions = nets.policy.out_dim
-    gamma, reg, temperature = config.gamma, config.policy_reg, config.gumbel_temperature
+    gamma, reg = config.gamma, config.policy_reg
+    form = action_form(continuous, n_actions, config.gumbel_temperature)
 
     def own_obs(obs, i):
         return jnp.swapaxes(jax.lax.dynamic_slice_in_dim(obs, i, 1, axis=1), 0, 1)  # [1, B, D]
@@ -319,12 +377,12 @@ def make_losses(config, nets: Networks, other_actions: str = "current", masks: A
         if nets.centralised:
             logits, upd = nets.policy.apply({"params": target_params, "batch_stats": target_stats}, next_obs,
                                             train=True, mutable=["batch_stats"])
-            return onehot_from_logits(masked(logits, mask)), upd["batch_stats"]
+            return form.greedy(masked(logits, mask)), upd["batch_stats"]
         logits, upd = nets.one_policy.apply({"params": take(target_params, i), "batch_stats": take(target_stats, i)},
                                             own_obs(next_obs, i), train=True, mutable=["batch_stats"])
         logits = masked(logits, agent_slice(mask, i))
         onehot = jnp.zeros(next_obs.shape[:2] + (n_actions,), next_obs.dtype)
-        onehot = jax.lax.dynamic_update_slice_in_dim(onehot, jnp.swapaxes(onehot_from_logits(logits), 0, 1), i, 1)
+        onehot = jax.lax.dynamic_update_slice_in_dim(onehot, jnp.swapaxes(form.greedy(logits), 0, 1), i, 1)
         return onehot, put(target_stats, upd["batch_stats"], i)
 
     def critic_loss(critic_i, target_critic_i, batch, target_onehot, i):
@@ -335,7 +393,7 @@ def make_losses(config, nets: Networks, other_actions: str = "current", masks: A
             y = jax.lax.stop_gradient(reward + gamma * next_q)
         else:
             y = jax.lax.stop_gradient(reward + gamma * (1.0 - batch.terminal) * next_q)
-        onehot = jax.nn.one_hot(batch.action, n_actions, dtype=batch.obs.dtype)
+        onehot = form.stored(batch.action, batch.obs.dtype)
         q = nets.one_critic.apply({"params": critic_i}, nets.critic_part(batch.obs, onehot, i), train=True)[0, :, 0]
         return jnp.mean(jnp.square(q - y)), q
 
@@ -344,15 +402,15 @@ def make_losses(config, nets: Networks, other_actions: str = "current", masks: A
             logits, upd = nets.policy.apply({"params": policy_params, "batch_stats": policy_stats}, batch.obs,
                                             train=True, mutable=["batch_stats"])
             logits = masks.apply(logits, batch.avail)
-            return jax.lax.stop_gradient(onehot_from_logits(logits)), upd["batch_stats"]
-        return jax.nn.one_hot(batch.action, n_actions, dtype=batch.obs.dtype), policy_stats
+            return jax.lax.stop_gradient(form.greedy(logits)), upd["batch_stats"]
+        return form.stored(batch.action, batch.obs.dtype), policy_stats
 
     def policy_loss(policy_i, stats_i, critic_i, obs, others, gumbel, i, avail=None):
         raw, upd = nets.one_policy.apply({"params": policy_i, "batch_stats": stats_i}, own_obs(obs, i),
                                          train=True, mutable=["batch_stats"])
         raw = raw[0]
         logits = masked(raw, agent_slice(masks.of(avail), i))
-        action = gumbel_straight_through(logits, gumbel, temperature)
+        action = form.pathwise(logits, gumbel)
         actions = jax.lax.dynamic_update_slice_in_dim(others, action[:, None, :], i, axis=1)
         q = nets.one_critic.apply({"params": jax.lax.stop_gradient(critic_i)},
                                   nets.critic_part(obs, actions, i), train=True)[0, :, 0]
@@ -372,6 +430,11 @@ def policy_optimizer(config) -> optax.GradientTransformation:
     return optax.chain(torch_clip_by_global_norm(config.policy_clip), torch_adam(config.pi_lr))
 
 
+def action_rms(actions):
+    """Root mean square of continuous actions ``[B, U]`` (1: saturated at +-1) -> ``[]``."""
+    return jnp.sqrt(jnp.mean(jnp.square(actions)))
+
+
 def entropy(logits):
     """Entropy of ``softmax(logits)``, averaged over the leading batch axis: ``[B, U] -> []``."""
     log_p = jax.nn.log_softmax(logits, axis=-1)
@@ -381,12 +444,14 @@ def entropy(logits):
 def make_learner(config, env, centralised: bool):
     """The MADDPG (``centralised``) or DDPG learner (see the module docstring)."""
     m = config.method
-    n_agents, width, n_actions = env.n_agents, env.max_obs_dim, max(env.n_actions)
-    masks = action_masks(env)
+    continuous = is_continuous(env)
+    n_agents, width, n_actions = env.n_agents, env.max_obs_dim, max(action_sizes(env))
+    masks = NO_MASKS if continuous else action_masks(env)
     own_counts = None if masks.counts is None else jnp.asarray(masks.counts)[:, None, :]  # agent-major [A, 1, U]
-    nets = make_networks(m, env.obs_dims, n_actions, centralised)
+    nets = make_networks(m, env.obs_dims, n_actions, centralised, continuous)
     rule = m.other_actions if centralised else "buffer"
-    losses = make_losses(m, nets, rule, masks)
+    losses = make_losses(m, nets, rule, masks, continuous)
+    form = action_form(continuous, n_actions, m.gumbel_temperature)
     critic_tx, policy_tx = critic_optimizer(m), policy_optimizer(m)
 
     def init(k_pol, k_crit):
@@ -401,14 +466,22 @@ def make_learner(config, env, centralised: bool):
                            policy_opt=jax.vmap(policy_tx.init)(pvars["params"]),
                            critic_opt=jax.vmap(critic_tx.init)(cparams))
 
-    def act(state: ActorCriticState, obs, key, explore: bool, step=None, avail=None):
+    def act(state: ActorCriticState, obs, key, explore: bool, step=None, avail=None, noise=None):
         """Actions ``[..., A]`` for ``obs [..., A, D]`` (running statistics): exploring, the hard
         Gumbel-Softmax sample (a categorical sample of the logits); else greedy (among the available
-        actions)."""
-        del step
+        actions).  Continuous: ``[..., A, U]``, the policies' outputs, plus (exploring, with the OU
+        state ``noise [..., A, U]`` and ``step``) the annealed noise, clipped to ``[-1, 1]``."""
         flat = obs.reshape((-1,) + obs.shape[-2:])
         logits = nets.policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats}, flat,
                                    train=False)
+        if continuous:
+            action = logits.reshape(obs.shape[:-1] + (n_actions,))
+            if not explore or noise is None or step is None:
+                return action
+            episode = (step // config.episode_length) * config.n_rollouts  # the code's ep_i
+            scale = noise_scale(episode, m.n_exploration_episodes, m.init_noise_scale, m.final_noise_scale)
+            return explore_action(action, noise, scale)
+        del step, noise
         logits = masks.apply(logits, avail)
         actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
@@ -450,10 +523,13 @@ def make_learner(config, env, centralised: bool):
         """
         keys = jax.vmap(jax.random.split)(jax.random.split(key, n_agents))  # agent i: (sample, gumbel)
         batches = jax.vmap(lambda k: data.sample(k, config.batch_size))(keys[:, 0])  # leaves [A, B, ...]
-        gumbels = jax.vmap(lambda k: gumbel_noise(k, (config.batch_size, n_actions)))(keys[:, 1])
+        if continuous:  # the pathwise gradient needs no draws
+            gumbels = jnp.zeros((n_agents, config.batch_size, n_actions))
+        else:
+            gumbels = jax.vmap(lambda k: gumbel_noise(k, (config.batch_size, n_actions)))(keys[:, 1])
         pp, ps, cp = state.policy_params, state.policy_stats, state.critic_params
         diag = lambda x: x[agents, :, agents]  # noqa: E731  [A_mb, B, A, ...] -> [A, B, ...]: agent i on minibatch i
-        buffer_onehot = jax.nn.one_hot(batches.action, n_actions, dtype=batches.obs.dtype)  # [A_mb, B, A, U]
+        buffer_onehot = form.stored(batches.action, batches.obs.dtype)  # [A_mb, B, A, U]
 
         def own_mask(avail):
             """Agent ``i``'s mask on minibatch ``i``, agent-major ``[A, B, U]`` (or the counts' ``[A, 1, U]``;
@@ -478,11 +554,11 @@ def make_learner(config, env, centralised: bool):
             target_logits = jax.vmap(functools.partial(
                 policy_logits, state.target_policy_params, state.target_policy_stats))(batches.next_obs)
             target_logits = masks.apply(target_logits, batches.next_avail)
-            target_onehot = onehot_from_logits(target_logits)
+            target_onehot = form.greedy(target_logits)
             next_x = parts(batches.next_obs, target_onehot)
         else:  # own only: the diagonal
             own_next = diag(batches.next_obs)  # [A, B, D]
-            next_x = own_next, onehot_from_logits(masked(jnp.swapaxes(policy_logits(
+            next_x = own_next, form.greedy(masked(jnp.swapaxes(policy_logits(
                 state.target_policy_params, state.target_policy_stats, jnp.swapaxes(own_next, 0, 1)), 0, 1),
                 own_mask(batches.next_avail)))
         next_q = nets.critic.apply({"params": state.target_critic_params}, next_x, train=True)[..., 0]
@@ -514,7 +590,7 @@ def make_learner(config, env, centralised: bool):
                 popt_i = take(popt, i)
                 upd, popt_i = policy_tx.update(pgrad, popt_i, policy_i)
                 pp, popt = put(pp, optax.apply_updates(policy_i, upd), i), put(popt, popt_i, i)
-                return (pp, popt), (ploss, global_norm(pgrad), entropy(logits))
+                return (pp, popt), (ploss, global_norm(pgrad), spread(logits))
 
             (pp, popt), (ploss, policy_norm, ent) = jax.lax.scan(
                 policy_step, (pp, state.policy_opt), (batches, gumbels, agents))
@@ -525,7 +601,7 @@ def make_learner(config, env, centralised: bool):
             def policy_loss(params):
                 raw = stacked_policy(params, own_obs)  # [A, B, U]
                 logits = masked(raw, own_mask(batches.avail))
-                action = gumbel_straight_through(logits, gumbels, m.gumbel_temperature)
+                action = form.pathwise(logits, gumbels)
                 onehot = jnp.where(eye, action[:, :, None, :], buffer_onehot)
                 q = nets.critic.apply({"params": jax.lax.stop_gradient(cp)}, parts(batches.obs, onehot),
                                       train=True)[..., 0]
@@ -533,7 +609,7 @@ def make_learner(config, env, centralised: bool):
                 return jnp.sum(loss), (loss, logits)
 
             (_, (ploss, logits)), pgrad = jax.value_and_grad(policy_loss, has_aux=True)(pp)
-            policy_norm, ent = per_agent_norm(pgrad), jax.vmap(entropy)(logits)
+            policy_norm, ent = per_agent_norm(pgrad), jax.vmap(spread)(logits)
             upd, popt = jax.vmap(policy_tx.update)(pgrad, state.policy_opt, pp)
             pp = optax.apply_updates(pp, upd)
 
@@ -543,15 +619,22 @@ def make_learner(config, env, centralised: bool):
             target_policy_stats=moved_stats(state.target_policy_stats, batches.next_obs, own_only=not centralised),
             target_critic_params=soft_update(state.target_critic_params, cp, m.tau),
             target_policy_params=soft_update(state.target_policy_params, pp, m.tau))
-        metrics = dict(critic_loss=jnp.sum(mse), critic_grad_norm=critic_norm, policy_loss=ploss,
-                       policy_grad_norm=policy_norm, entropy=ent)
+        metrics = {"critic_loss": jnp.sum(mse), "critic_grad_norm": critic_norm, "policy_loss": ploss,
+                   "policy_grad_norm": policy_norm, spread_name: ent}
         return state, metrics
 
-    names = ("critic_loss", "critic_grad_norm", "policy_loss", "entropy", "policy_grad_norm")
+    # the policies' spread: discrete, the entropy of softmax(logits); continuous, the actions' RMS
+    spread, spread_name = (action_rms, "action_rms") if continuous else (entropy, "entropy")
+    names = ("critic_loss", "critic_grad_norm", "policy_loss", spread_name, "policy_grad_norm")
+    noise = None
+    if continuous:
+        noise = Exploration(init=lambda r: ou_reset((r, n_agents, n_actions)),
+                            step=lambda x, key, fresh: ou_step(jnp.where(fresh[:, None, None], 0.0, x), key))
     return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=names,
                    networks=dict(policy=nets.policy, critic=nets.critic),
                    optimizers=dict(critic=critic_tx, policy=policy_tx),
-                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params), handles=EVERYTHING)
+                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params), handles=EVERYTHING,
+                   noise=noise)
 
 
 def build_maddpg(config, env):

@@ -18,10 +18,13 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
+from envs_jax.protocol import action_sizes, is_continuous
 from maac_jax.buffer import Batch
 from maac_jax.config import MethodConfig, require
+from maac_jax.continuous import GaussianPolicies, TanhGaussian
 from maac_jax.methods.base import EVERYTHING, ActorCriticState, Learner
 from maac_jax.networks import ActionMasks, Policies, action_masks, logit_square_mean
 from maac_jax.optim import (global_norm, per_agent_clip, per_agent_norm, soft_update, torch_adam,
@@ -47,6 +50,10 @@ class SACConfig(MethodConfig):
       critic_clip_per_agent: the critic gradient is clipped to this times
         the number of agents.
       policy_clip: per-policy gradient norm clip.
+      baseline_samples: continuous actions: ``K``, the own actions sampled
+        per transition to estimate the baseline ``b_i = E_{a_i' ~ pi_i}
+        Q_i(o, (a_i', a_-i))`` (an unbiased estimate for any ``K``; see
+        :func:`make_continuous_losses` for the measured choice).
     """
 
     pol_hidden_dim: int = 128
@@ -60,9 +67,10 @@ class SACConfig(MethodConfig):
     policy_reg: float = 1e-3
     critic_clip_per_agent: float = 10.0
     policy_clip: float = 0.5
+    baseline_samples: int = 8
 
     def validate(self) -> None:
-        require(self, ">=1", "pol_hidden_dim")
+        require(self, ">=1", "pol_hidden_dim", "baseline_samples")
         check_critic_hidden(self)
         require(self, ">0", "pi_lr", "q_lr", "reward_scale", "critic_clip_per_agent", "policy_clip")
         require(self, ">=0", "critic_weight_decay", "policy_reg")
@@ -161,6 +169,65 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
     return critic_loss, policy_loss
 
 
+def make_continuous_losses(policy, dist, critic, cfg: LossConfig, n_samples: int, regulariser=None,
+                           critic_metrics=None):
+    """:func:`make_losses` for continuous actions: squashed-Gaussian policies (``dist``, a
+    :class:`~maac_jax.continuous.TanhGaussian`) and a critic ``critic(obs, actions [B, A, U],
+    own_samples=None) -> (q [B, A], sample_q [K, B, A] or None, aux)``.
+
+    Critic target, as the discrete one: ``r + gamma Q'(o', a') - log pi'(a') / reward_scale`` with
+    ``a'`` sampled from the target policies.  Policy loss, MAAC's score-function form with the
+    multi-agent baseline: for all agents' actions ``a ~ pi`` (current policies), ``mean[log pi_i(a_i)
+    sg(log pi_i(a_i) / reward_scale - (Q_i(o, a) - b_i))]`` where ``b_i`` is the mean of
+    ``Q_i(o, (a_i'^k, a_-i))`` over ``K = n_samples`` fresh draws ``a_i'^k ~ pi_i`` (not reusing
+    ``a_i``, so the baseline stays independent of it and the gradient unbiased).  The gradient is
+    the score function's: ``log pi_i`` is differentiated at the sampled pre-tanh action held fixed.
+    The regulariser averages the squares of each agent's own policy outputs (``loc`` and raw scale);
+    ``entropy`` is the one-sample estimate ``-mean log pi``.
+
+    Choice of ``K`` (default 8): ``python -m benchmarks.baseline_samples`` measures, on a fixed batch,
+    the spread of the policy gradient over draws and the cost of an update iteration for ``K`` in
+    1..32 (``results/benchmarks/baseline_samples.txt``).
+    """
+    regulariser = regulariser or (lambda aux: 0.0)
+    critic_metrics = critic_metrics or (lambda aux: {})
+    out_mask = np.concatenate([dist.mask, dist.mask], axis=1)  # [A, 2U]: loc and scale entries
+    counts = None if out_mask.all() else out_mask
+
+    def critic_loss(critic_params, target_critic_params, target_policy_vars, batch: Batch, key):
+        next_params, _ = policy.apply(target_policy_vars, batch.next_obs, train=True, mutable=["batch_stats"])
+        nxt = dist.sample(next_params, key)
+        next_q, _, _ = critic.apply({"params": target_critic_params}, batch.next_obs, nxt.action)
+        if batch.terminal is None:
+            target = batch.reward + cfg.gamma * next_q - nxt.log_prob / cfg.reward_scale
+        else:
+            live = 1.0 - batch.terminal[:, None]
+            target = batch.reward + live * (cfg.gamma * next_q - nxt.log_prob / cfg.reward_scale)
+        target = jax.lax.stop_gradient(target)
+        q, _, aux = critic.apply({"params": critic_params}, batch.obs, batch.action)
+        mse = jnp.mean(jnp.square(q - target), axis=0)  # [A]
+        loss = jnp.sum(mse) + jnp.sum(regulariser(aux))
+        return loss, dict(critic_loss=loss, critic_mse=mse, **critic_metrics(aux))
+
+    def policy_loss(policy_params, policy_stats, critic_params, obs, key, avail=None):
+        del avail  # continuous actions have no availability masks
+        raw, updates = policy.apply(
+            {"params": policy_params, "batch_stats": policy_stats}, obs, train=True, mutable=["batch_stats"])
+        k_act, k_base = jax.random.split(key)
+        drawn = jax.lax.stop_gradient(dist.sample(raw, k_act))
+        log_pi = dist.log_prob(raw, drawn.pre_tanh)  # the score function: the draw held fixed
+        own = jax.lax.stop_gradient(dist.sample(jnp.broadcast_to(raw, (n_samples,) + raw.shape), k_base).action)
+        q, sample_q, _ = critic.apply({"params": jax.lax.stop_gradient(critic_params)}, obs, drawn.action,
+                                      own_samples=own)
+        advantage = q - jnp.mean(sample_q, axis=0)
+        signal = jax.lax.stop_gradient(log_pi / cfg.reward_scale - advantage)
+        per_agent = jnp.mean(log_pi * signal, axis=0) + cfg.policy_reg * logit_square_mean(raw, counts, (0, 2))
+        metrics = dict(policy_loss=per_agent, entropy=-jnp.mean(log_pi, axis=0))
+        return jnp.sum(per_agent), (updates["batch_stats"], metrics)
+
+    return critic_loss, policy_loss
+
+
 class CriticParts(NamedTuple):
     """A critic for the SAC learner.
 
@@ -206,19 +273,31 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
     """The SAC learner (see module docstring) of ``config`` (a ``TrainConfig`` whose method config is
     a :class:`SACConfig`) over ``critic_parts``."""
     m = config.method
-    n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, max(env.n_actions)
-    masks = action_masks(env)
-    policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.pol_hidden_dim)
+    continuous = is_continuous(env)
+    n_agents, obs_dim, n_actions = env.n_agents, env.max_obs_dim, max(action_sizes(env))
     critic = critic_parts.module
-    critic_loss, policy_loss = make_losses(policy, critic, loss_config(m), regulariser=critic_parts.regulariser,
-                                           critic_metrics=critic_parts.metrics, masks=masks)
+    if continuous:
+        masks = NO_MASKS
+        dist = TanhGaussian(env.action_dims)
+        policy = GaussianPolicies(obs_dims=tuple(env.obs_dims), action_dims=tuple(env.action_dims),
+                                  hidden_dim=m.pol_hidden_dim)
+        critic_loss, policy_loss = make_continuous_losses(
+            policy, dist, critic, loss_config(m), m.baseline_samples, regulariser=critic_parts.regulariser,
+            critic_metrics=critic_parts.metrics)
+        dummy_actions = jnp.zeros((2, n_agents, n_actions))
+    else:
+        masks = action_masks(env)
+        policy = Policies(obs_dims=tuple(env.obs_dims), n_actions=n_actions, hidden_dim=m.pol_hidden_dim)
+        critic_loss, policy_loss = make_losses(policy, critic, loss_config(m), regulariser=critic_parts.regulariser,
+                                               critic_metrics=critic_parts.metrics, masks=masks)
+        dummy_actions = jnp.zeros((2, n_agents), jnp.int32)
     critic_tx = critic_optimizer(m, n_agents)
     policy_tx = policy_optimizer(m)
 
     def init(k_pol, k_crit) -> ActorCriticState:
         dummy_obs = jnp.zeros((2, n_agents, obs_dim))
         pvars = policy.init(k_pol, dummy_obs, train=False)
-        cparams = critic.init(k_crit, dummy_obs, jnp.zeros((2, n_agents), jnp.int32))["params"]
+        cparams = critic.init(k_crit, dummy_obs, dummy_actions)["params"]
         return ActorCriticState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
                         target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
                         critic_params=cparams, target_critic_params=cparams,
@@ -226,10 +305,14 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
 
     def act(state: ActorCriticState, obs, key, explore: bool, step=None, avail=None):
         """Actions ``[..., A]`` for observations ``[..., A, D]`` (running BN statistics): sampled from
-        the policies when exploring, else their argmax (among the available actions)."""
+        the policies when exploring, else their argmax (among the available actions).  Continuous:
+        ``[..., A, U]``, a squashed-Gaussian draw, else ``tanh(loc)``."""
         del step
         flat = obs.reshape((-1,) + obs.shape[-2:])
         logits = policy.apply({"params": state.policy_params, "batch_stats": state.policy_stats}, flat, train=False)
+        if continuous:
+            action = dist.sample(logits, key).action if explore else dist.mode(logits)
+            return action.reshape(obs.shape[:-1] + (n_actions,))
         logits = masks.apply(logits, avail)
         actions = jax.random.categorical(key, logits, axis=-1) if explore else jnp.argmax(logits, -1)
         return actions.reshape(obs.shape[:-1])
@@ -267,4 +350,5 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         + critic_parts.metric_names
     return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=names,
                    networks=dict(policy=policy, critic=critic), optimizers=dict(critic=critic_tx, policy=policy_tx),
-                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params), handles=EVERYTHING)
+                   parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params),
+                   handles=EVERYTHING | ({"action_sizes"} if continuous else set()))

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax.protocol import is_continuous
 from maac_jax.buffer import Batch
 from maac_jax.environment import check_action_space, make_env
 from maac_jax.methods import get_method
@@ -44,6 +45,10 @@ def _maac_reference(config):
 @functools.lru_cache(maxsize=64)
 def _matched(config) -> int:
     env = make_env(config)
+    if is_continuous(env) and not MAACConfig.continuous_actions:
+        raise ValueError(f"critic_hidden_dim 0 matches {config.method.name}'s critic to MAAC's parameter count, "
+                         f"but MAAC has no continuous version to count on {config.env} yet: give critic_hidden_dim "
+                         "(--critic-hidden-dim; maddpg-pytorch's is 64)")
     target = sum(param_counts(_maac_reference(config), env).values())
 
     def total(h):

@@ -1,0 +1,180 @@
+"""MAAC with continuous actions: the one-Q attention critic, its K-sample baseline, and the losses.
+
+- The critic's ``sample_q`` (``K`` own actions at the cost of ``K`` own
+  encodings and heads) equals ``K`` whole critic calls with agent ``i``'s
+  action replaced, for every agent and sample.
+- Critic and policy losses and their gradients, in float64, against the loop
+  transcription ``maac_loops.continuous_*`` (per agent, per head, the
+  baseline as ``K`` separate critic evaluations), agents with different
+  action sizes (2, 2, 3) so the padding is exercised; the draws are the same
+  standard normals (reproduced from the keys as the losses split them).
+- The K-sample baseline is unbiased: on a critic quadratic in the own
+  action, the mean of many K-sample estimates matches the expectation under
+  the squashed Gaussian (Gauss-Hermite quadrature, exact to ~1e-12) within
+  5 standard errors, for K = 1 and K = 8, and its spread falls as 1/sqrt(K).
+"""
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import maac_loops as L
+from maac_jax.buffer import Batch
+from maac_jax.continuous import GaussianPolicies, TanhGaussian
+from maac_jax.methods.maac import AttentionCritic, attention_regulariser
+from maac_jax.methods.sac import LossConfig, make_continuous_losses
+
+DIMS, ADIMS = (6, 6, 4), (2, 2, 3)
+A, W, U, B, K, HEADS, HIDDEN = 3, 6, 3, 8, 4, 2, 8
+CFG = LossConfig(gamma=0.95, reward_scale=10.0, policy_reg=1e-3)
+
+
+def nets():
+    critic = AttentionCritic(obs_dims=DIMS, n_actions=U, hidden_dim=HIDDEN, attend_heads=HEADS, continuous=True,
+                             action_dims=ADIMS)
+    policy = GaussianPolicies(obs_dims=DIMS, action_dims=ADIMS, hidden_dim=HIDDEN)
+    return critic, policy
+
+
+def data(rng):
+    mask = (np.arange(W)[None] < np.array(DIMS)[:, None])[None]
+    amask = (np.arange(U)[None] < np.array(ADIMS)[:, None])[None]
+    return Batch(obs=jnp.asarray(rng.normal(size=(B, A, W)) * mask),
+                 action=jnp.asarray(rng.uniform(-1, 1, (B, A, U)) * amask),
+                 reward=jnp.asarray(rng.normal(size=(B, A))),
+                 next_obs=jnp.asarray(rng.normal(size=(B, A, W)) * mask))
+
+
+def params(seed):
+    critic, policy = nets()
+    rng = np.random.default_rng(seed)
+    batch = data(rng)
+    k = jax.random.split(jax.random.PRNGKey(seed), 4)
+    cp = critic.init(k[0], batch.obs, batch.action)["params"]
+    tcp = critic.init(k[1], batch.obs, batch.action)["params"]
+    pv = policy.init(k[2], batch.obs, train=False)
+    tpv = policy.init(k[3], batch.obs, train=False)
+    # policies away from their init (wider outputs, so tanh and the scale floor both matter)
+    pv = {**pv, "params": jax.tree.map(lambda x: 3.0 * x, pv["params"])}
+    tpv = {**tpv, "params": jax.tree.map(lambda x: 3.0 * x, tpv["params"])}
+    as64 = lambda tree: jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), tree)  # noqa: E731 (init is float32)
+    return critic, policy, batch, as64(cp), as64(tcp), as64(pv), as64(tpv)
+
+
+def test_sample_q_equals_whole_critic_calls_with_the_own_action_replaced():
+    with jax.enable_x64(True):
+        critic, _, batch, cp, _, _, _ = params(0)
+        own = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (K, B, A, U)))
+        q, sample_q, aux = critic.apply({"params": cp}, batch.obs, batch.action, own_samples=own)
+        chex.assert_shape(q, (B, A))
+        chex.assert_shape(sample_q, (K, B, A))
+        q_alone, none, _ = critic.apply({"params": cp}, batch.obs, batch.action)
+        assert none is None
+        np.testing.assert_allclose(q_alone, q, rtol=1e-12)
+        for k in range(K):
+            for i in range(A):
+                swapped = batch.action.at[:, i].set(own[k, :, i])
+                whole, _, _ = critic.apply({"params": cp}, batch.obs, swapped)
+                np.testing.assert_allclose(sample_q[k, :, i], whole[:, i], rtol=1e-10, atol=1e-12)
+        # and the transcription's critic agrees with the module
+        want = L.continuous_critic_forward(np, L.to64(cp), np.asarray(batch.obs), np.asarray(batch.action), DIMS,
+                                           ADIMS, HEADS)
+        np.testing.assert_allclose(q, np.stack(want, axis=1), rtol=1e-10, atol=1e-12)
+        # padded action entries are never read
+        junk = batch.action + 7.0 * (np.arange(U)[None, None] >= np.array(ADIMS)[None, :, None])
+        np.testing.assert_allclose(critic.apply({"params": cp}, batch.obs, junk)[0], q, rtol=1e-12)
+
+
+def test_critic_loss_and_gradient_match_the_loop_in_float64():
+    with jax.enable_x64(True):
+        critic, policy, batch, cp, tcp, pv, tpv = params(2)
+        regulariser, metrics = attention_regulariser(1e-3)
+        dist = TanhGaussian(ADIMS)
+        critic_loss, _ = make_continuous_losses(policy, dist, critic, CFG, K, regulariser, metrics)
+        key = jax.random.PRNGKey(5)
+        (loss, met), grad = jax.value_and_grad(critic_loss, has_aux=True)(cp, tcp, tpv, batch, key)
+        eps = np.asarray(jax.random.normal(key, (B, A, U)))  # the target actions' draws
+        ys = L.continuous_critic_targets(np, L.to64(tcp), L.to64(tpv["params"]), np.asarray(batch.reward),
+                                         np.asarray(batch.next_obs), eps, DIMS, ADIMS, HEADS, CFG.gamma,
+                                         CFG.reward_scale)
+        ys = [np.asarray(y) for y in ys]
+
+        def loop_loss(xp, p):
+            qs = L.continuous_critic_forward(xp, p, np.asarray(batch.obs), np.asarray(batch.action), DIMS, ADIMS,
+                                             HEADS)
+            mse = sum(xp.mean((qs[i] - ys[i]) ** 2) for i in range(A))
+            return mse + jnp.sum(regulariser(critic.apply({"params": p}, batch.obs, batch.action)[2])) \
+                if xp is jnp else mse
+
+        mse_want = loop_loss(np, L.to64(cp))
+        np.testing.assert_allclose(float(jnp.sum(met["critic_mse"])), mse_want, rtol=1e-10)
+        want_grad = jax.grad(lambda p: loop_loss(jnp, p))(jax.tree.map(jnp.asarray, L.to64(cp)))
+        for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(grad), jax.tree.leaves(want_grad)):
+            np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-12, err_msg=jax.tree_util.keystr(path))
+        assert float(loss) > float(jnp.sum(met["critic_mse"]))  # the attention penalty is in the loss
+
+
+def test_policy_loss_and_gradient_match_the_loop_in_float64():
+    with jax.enable_x64(True):
+        critic, policy, batch, cp, _, pv, _ = params(3)
+        dist = TanhGaussian(ADIMS)
+        _, policy_loss = make_continuous_losses(policy, dist, critic, CFG, K)
+        key = jax.random.PRNGKey(7)
+        (total, (stats, met)), grad = jax.value_and_grad(policy_loss, has_aux=True)(
+            pv["params"], pv["batch_stats"], cp, batch.obs, key)
+        k_act, k_base = jax.random.split(key)
+        eps = np.asarray(jax.random.normal(k_act, (B, A, U)))
+        eps_k = np.asarray(jax.random.normal(k_base, (K, B, A, U)))
+        args = (np.asarray(batch.obs), eps, eps_k, DIMS, ADIMS, HEADS, CFG.reward_scale, CFG.policy_reg)
+        p64 = L.to64(pv["params"])
+        want = L.continuous_policy_losses(np, p64, p64, L.to64(cp), *args)
+        np.testing.assert_allclose(met["policy_loss"], np.asarray(want), rtol=1e-9, atol=1e-12)
+        want_grad = jax.grad(lambda p: sum(L.continuous_policy_losses(
+            jnp, p, p64, L.to64(cp), *args, stop_gradient=jax.lax.stop_gradient)))(jax.tree.map(jnp.asarray, p64))
+        for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(grad), jax.tree.leaves(want_grad)):
+            np.testing.assert_allclose(g, w, rtol=1e-7, atol=1e-12, err_msg=jax.tree_util.keystr(path))
+        assert float(jnp.max(jnp.abs(grad["fc1"]["kernel"]))) > 1e-6  # the advantage reaches the policy
+        chex.assert_shape(met["entropy"], (A,))
+
+
+# ------------------------------------------------------------------ unbiasedness
+def squashed_moments(loc, std, n=80):
+    """``E[tanh(u)]`` and ``E[tanh(u)^2]`` for ``u ~ N(loc, std^2)`` by Gauss-Hermite quadrature."""
+    x, w = np.polynomial.hermite_e.hermegauss(n)
+    t = np.tanh(loc + std * x)
+    w = w / w.sum()
+    return float(np.sum(w * t)), float(np.sum(w * t * t))
+
+
+@pytest.mark.parametrize("k", [1, 8])
+def test_the_k_sample_baseline_is_unbiased_on_a_quadratic_critic(k):
+    """``Q(a) = c0 + c1 a1 + c2 a2 + c3 a1^2 + c4 a2^2``, independent coordinates: the closed form
+    is ``c0 + sum_d c_d E[a_d] + c_{d+2} E[a_d^2]``; the estimate is ``mean_k Q(a^k)`` with ``a^k``
+    drawn as the policy loss draws its own actions (``dist.sample`` of the broadcast parameters)."""
+    dist = TanhGaussian((2, 2))
+    raw = jnp.asarray([[0.4, -1.1, 0.3, -0.8], [1.5, 0.2, -1.0, 0.5]])  # agents' (loc, raw scale)
+    c = np.asarray([0.7, 2.0, -1.5, 3.0, 1.2])
+    n = 40_000
+
+    def estimates(kk, seed):
+        def estimate(key):
+            a = dist.sample(jnp.broadcast_to(raw, (kk,) + raw.shape), key).action  # [K, A, 2]
+            q = c[0] + c[1] * a[..., 0] + c[2] * a[..., 1] + c[3] * a[..., 0] ** 2 + c[4] * a[..., 1] ** 2
+            return jnp.mean(q, axis=0)  # [A]
+
+        return np.asarray(jax.jit(jax.vmap(estimate))(jax.random.split(jax.random.PRNGKey(seed), n)))
+
+    est = estimates(k, k)
+    loc, std = (np.asarray(x) for x in dist.loc_std(raw))
+    for i in range(2):
+        m1, s1 = squashed_moments(loc[i, 0], std[i, 0])
+        m2, s2 = squashed_moments(loc[i, 1], std[i, 1])
+        exact = c[0] + c[1] * m1 + c[2] * m2 + c[3] * s1 + c[4] * s2
+        se = est[:, i].std() / np.sqrt(n)
+        assert abs(est[:, i].mean() - exact) < 5 * se, (i, est[:, i].mean(), exact, se)
+    if k == 8:  # the spread of one estimate falls as 1 / sqrt(K) (independent draws)
+        ratio = est.std(axis=0) / estimates(1, 99).std(axis=0)
+        np.testing.assert_allclose(ratio, 1 / np.sqrt(8), rtol=0.05)

@@ -1,0 +1,131 @@
+"""MADDPG and DDPG with continuous actions (``maddpg-pytorch``'s default mode).
+
+- One whole update iteration in float64 against the agent-by-agent loop of
+  ``test_maddpg_update`` run in the code's continuous mode (``tanh``
+  policies, target actions the target policies' outputs, the pathwise policy
+  gradient, the regulariser on the action; ``test_maddpg``'s transcription
+  with ``continuous=True``): every weight, target, statistic, Adam moment and
+  metric to 1e-8.
+- Acting: greedy is the policy's output; exploring adds the OU state times
+  the code's annealed scale (``ep_i`` = batch x rollouts) and clips to
+  ``[-1, 1]``; the trainer carries the OU state per rollout, restarts it at
+  every episode start and stores the exploring action it acted with.
+- The policy head: ``tanh`` of a last layer initialised in ``+-3e-3``.
+"""
+from __future__ import annotations
+
+import types
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from maac_jax import continuous as C
+from maac_jax.buffer import Batch
+from maac_jax.methods import get_method
+from maac_jax.train import make_train
+from test_maddpg_update import (A, AgentBatches, B, DIMS, U, W, adam_of, agent_keys, assert_tree_close, learner_of,
+                                loop_update, make_config, start_state)
+
+
+def continuous_env():
+    return types.SimpleNamespace(n_agents=A, obs_dims=DIMS, max_obs_dim=W, continuous_actions=True,
+                                 action_dims=(U,) * A)
+
+
+def random_batch(rng):
+    mask = (np.arange(W)[None] < np.array(DIMS)[:, None])[None]
+    return Batch(obs=jnp.asarray(rng.normal(size=(B, A, W)) * mask),
+                 action=jnp.asarray(rng.uniform(-1, 1, (B, A, U))),
+                 reward=jnp.asarray(rng.normal(size=(B, A))), next_obs=jnp.asarray(rng.normal(size=(B, A, W)) * mask))
+
+
+@pytest.mark.parametrize("method,rule", [("maddpg", "current"),
+                                         pytest.param("maddpg", "buffer", marks=pytest.mark.extended),
+                                         pytest.param("ddpg", None, marks=pytest.mark.extended)])
+def test_whole_continuous_update_iteration_matches_the_loop_in_float64(method, rule):
+    kw = dict(other_actions=rule) if rule else {}
+    # clips between the agents' gradient norms (measured: critics 9-11.7 maddpg, 3.6-8.1 ddpg; policies
+    # 0.72-1.04 maddpg, 0.17-1.09 ddpg)
+    critic_clip, policy_clip = (10.0, 0.9) if method == "maddpg" else (5.0, 0.5)
+    config = make_config(method, tau=0.3, pi_lr=0.01, q_lr=0.01, critic_clip=critic_clip, policy_clip=policy_clip,
+                         **kw)
+    cfg = config.method
+    with jax.enable_x64(True):
+        learner = get_method(method).build(config, continuous_env())
+        state = start_state(learner, seed=6)
+        key = jax.random.PRNGKey(13)
+        keys = agent_keys(key)
+        rng = np.random.default_rng(7)
+        batches = [random_batch(rng) for _ in range(A)]
+        data = AgentBatches([ks for ks, _ in keys], batches)
+        new, metrics = jax.jit(lambda s: learner.update_iteration(s, data, key))(state)
+        want, want_metrics = loop_update(cfg, method, state, batches, [None] * A, continuous=True)
+    got = learner_of(new)
+    for name in ("critic_params", "target_critic_params", "policy_params", "target_policy_params",
+                 "policy_stats", "target_policy_stats"):
+        assert_tree_close(getattr(got, name), want[name], name)
+    for name in ("policy_opt", "critic_opt"):
+        adam = adam_of(getattr(got, name))
+        np.testing.assert_array_equal(adam.count, want[name][0], err_msg=name)
+        assert_tree_close(adam.mu, want[name][1], f"{name}.mu")
+        assert_tree_close(adam.nu, want[name][2], f"{name}.nu")
+    assert set(metrics) == set(want_metrics) == set(learner.metric_names)
+    assert "action_rms" in metrics and "entropy" not in metrics
+    for name, value in want_metrics.items():
+        np.testing.assert_allclose(np.asarray(metrics[name]), value, rtol=1e-8, atol=1e-10, err_msg=name)
+    for kind, clip in (("critic", cfg.critic_clip), ("policy", cfg.policy_clip)):  # not vacuous: both cases
+        norms = want_metrics[f"{kind}_grad_norm"]
+        assert np.any(norms > clip) and np.any(norms < clip), (kind, norms)
+
+
+def test_tanh_head_init_and_acting():
+    config = make_config("maddpg", n_rollouts=12, episode_length=25)
+    learner = get_method("maddpg").build(config, continuous_env())
+    state = learner.init(*jax.random.split(jax.random.PRNGKey(0)))
+    fc3 = np.asarray(state.policy_params["fc3"]["kernel"])
+    assert np.abs(fc3).max() <= 3e-3 and np.abs(fc3).max() > 2e-3  # uniform(-3e-3, 3e-3)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (12, A, W))
+    greedy = learner.act(state, obs, jax.random.PRNGKey(2), False)
+    chex.assert_shape(greedy, (12, A, U))
+    assert np.all(np.abs(np.asarray(greedy)) < 1)
+    noise = 4.0 * jax.random.normal(jax.random.PRNGKey(3), (12, A, U))
+    step = 260  # batch 10 of 25-step episodes, 12 rollouts: the code's ep_i = 120
+    explored = learner.act(state, obs, jax.random.PRNGKey(2), True, step, noise=noise)
+    scale = 0.3 * (25000 - 120) / 25000
+    np.testing.assert_allclose(explored, np.clip(np.asarray(greedy) + scale * np.asarray(noise), -1, 1), rtol=1e-6)
+    assert np.any(np.abs(np.asarray(explored)) == 1.0)  # some clipped
+    # a policy sample without a step (evaluation): the deterministic policy itself
+    np.testing.assert_array_equal(learner.act(state, obs, jax.random.PRNGKey(2), True), greedy)
+    # the OU state restarts where an episode starts, then takes one step
+    x = jnp.ones((3, A, U))
+    fresh = jnp.asarray([True, False, True])
+    k = jax.random.PRNGKey(4)
+    np.testing.assert_allclose(learner.noise.step(x, k, fresh),
+                               C.ou_step(jnp.where(fresh[:, None, None], 0.0, x), k), rtol=1e-6)
+    chex.assert_shape(learner.noise.init(12), (12, A, U))
+
+
+def test_the_trainer_carries_the_noise_and_stores_the_actions_it_took():
+    """No update in the batch (buffer below the batch size): the stored last action is the initial
+    policy's output plus the carried OU state times the scale, clipped."""
+    config = get_method("maddpg").make_config(env="coop_nav", env_kwargs={"continuous": True}, n_rollouts=3,
+                                              episode_length=5, pol_hidden_dim=16, critic_hidden_dim=16,
+                                              batch_size=64, buffer_size=300, n_exploration_episodes=4)
+    trainer = make_train(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    state, metrics = jax.jit(trainer.run, static_argnums=2)(state, 0, 2)
+    assert int(metrics["updates_in_batch"].sum()) == 0
+    chex.assert_shape(state.noise, (3, 3, 2))
+    last = 2 * 5 - 1
+    obs_last, act_last = state.buffer.obs[last], state.buffer.action[last]
+    greedy = trainer.act(state.learner, obs_last, jax.random.PRNGKey(9), False)
+    scale = 0.3 * max(0, 4 - 3) / 4  # batch 1 of 3 rollouts: ep_i = 3
+    np.testing.assert_allclose(act_last, np.clip(np.asarray(greedy) + scale * np.asarray(state.noise), -1, 1),
+                               rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(act_last - greedy))) > 1e-3  # the noise is in it
+    # the step before the batch's first: every rollout's noise restarted, so after one step it is
+    # a single OU increment from zero; after five steps the process has moved on
+    assert np.all(np.isfinite(np.asarray(metrics["episode_return"])))
