@@ -18,6 +18,10 @@ batch 1024:
   buffer holds a batch);
 - the ratio of each to MAAC's, measured in the same process.
 
+``--continuous`` measures instead every method that handles continuous
+actions twice, on the task's discrete and continuous modes, side by side
+(seconds per update iteration and per 12-episode batch, and their ratios).
+
 ``--sweep N`` measures instead an N-setting hyper-parameter sweep trained in
 one program (:mod:`maac_jax.sweep`) against N separate runs of the same
 settings, in the same process: compile seconds, seconds per episode batch per
@@ -43,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax.protocol import action_sizes
 from maac_jax import default_config, make_train
 from maac_jax.methods import get_method
 from maac_jax.methods.sizing import param_counts
@@ -85,18 +90,21 @@ def memory_stats(compiled) -> dict:
     return out
 
 
-def measure(method: str, env: str, iters: int, reps: int, batches: int, n_agents: int = 8, config=None) -> dict:
+def measure(method: str, env: str, iters: int, reps: int, batches: int, n_agents: int = 8, config=None,
+            continuous: bool = False) -> dict:
     """Times one method on one task (see the module docstring).
 
     ``config`` (a ``TrainConfig``) replaces the default one built from
     ``method``, ``env`` and ``n_agents`` (``benchmarks.scaling`` passes its
-    sizes that way).
+    sizes that way); ``continuous``: the task's continuous mode.
     """
     if config is None:
         spec = get_method(method)
         overrides = dict(buffer_size=100_000) if "buffer_size" in spec.uses else {}
         if env == "ctc":
             overrides["env_kwargs"] = {"n_agents": n_agents}
+        if continuous:
+            overrides["env_kwargs"] = {**overrides.get("env_kwargs", {}), "continuous": True}
         config = default_config(env, method=method, **overrides)
         assert set(overrides) <= spec.uses
     method, env = config.method.name, config.env
@@ -155,7 +163,7 @@ def measure(method: str, env: str, iters: int, reps: int, batches: int, n_agents
 
     per_batch = min(_time(run_batches, max(1, reps - 1))) / batches
     return dict(method=method, env=env, params=policy_n + critic_n, iter_s=per_iter, batch_s=per_batch,
-                obs_dims=tuple(int(d) for d in trainer.env.obs_dims), n_actions=int(trainer.env.n_actions[0]),
+                obs_dims=tuple(int(d) for d in trainer.env.obs_dims), n_actions=int(action_sizes(trainer.env)[0]),
                 episode_length=config.episode_length,
                 gflop=flops / 1e9, gflops=flops / per_iter / 1e9,
                 iters_per_batch=float(np.asarray(m["updates_in_batch"]).mean()), compile_s=compile_run,
@@ -231,6 +239,17 @@ def print_sweep_rows(rows: list[dict]) -> None:
           "batches that fill the buffer to a batch + the timed batches)")
 
 
+def print_continuous_rows(pairs) -> None:
+    print(f"{'task':<12} {'method':<13} {'params d/c':>17} {'s/iter d':>9} {'s/iter c':>9} {'c/d':>6} "
+          f"{'s/batch d':>10} {'s/batch c':>10} {'c/d':>6}")
+    for d, c in pairs:
+        print(f"{d['env']:<12} {d['method']:<13} {d['params']:>8,}/{c['params']:<8,} {d['iter_s']:>9.4f} "
+              f"{c['iter_s']:>9.4f} {c['iter_s'] / d['iter_s']:>5.2f}x {d['batch_s']:>10.3f} {c['batch_s']:>10.3f} "
+              f"{c['batch_s'] / d['batch_s']:>5.2f}x")
+    print("(default sizes, batch 1024, the same process; continuous: the fork's continuous mode of the task, "
+          "MAAC's baseline from K = baseline_samples own actions, MADDPG's OU exploration)")
+
+
 def main(argv=None) -> None:
     from maac_jax.methods import METHODS
 
@@ -244,10 +263,26 @@ def main(argv=None) -> None:
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     p.add_argument("--sweep", type=int, default=0, metavar="N",
                    help="instead: an N-setting sweep in one program against N separate runs (maac_jax.sweep)")
+    p.add_argument("--continuous", action="store_true",
+                   help="instead: each method discrete and continuous (the task's continuous mode) side by side")
     args = p.parse_args(argv)
     if args.quick:
         args.iters, args.reps, args.batches = 3, 1, 1
     methods = list(METHODS) if args.method == ["all"] else args.method
+    if args.continuous:
+        print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
+        pairs = []
+        for e in args.env:
+            for m in methods:
+                if not get_method(m).config_class.continuous_actions:
+                    continue
+                pair = [measure(m, e, args.iters, args.reps, args.batches, args.n_agents, continuous=c)
+                        for c in (False, True)]
+                pairs.append(pair)
+                print(f"measured {e} {m}", flush=True)
+        print()
+        print_continuous_rows(pairs)
+        return
     if args.sweep:
         print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
         rows = []

@@ -62,3 +62,37 @@ def test_a_discrete_run_is_not_resumed_as_continuous(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "cannot change --continuous (saved False, given True)" in err and "\n" not in err
+
+
+def test_a_continuous_maddpg_run_resumes_exactly_with_its_noise(tmp_path):
+    """MADDPG with continuous actions carries an OU state per rollout (``TrainState.noise``): a run
+    interrupted after 2 of 4 batches and resumed from its checkpoint ends bit for bit where the
+    uninterrupted run does, noise included, and its CSV has the continuous metric."""
+    import csv
+
+    import jax
+    import numpy as np
+
+    from maac_jax.runner import Run, RunOptions
+    from test_checkpoint import interrupt_after  # pytest puts tests/ on sys.path
+
+    config = get_method("maddpg").make_config(env="coop_nav", env_kwargs={"continuous": True}, n_rollouts=2,
+                                              episode_length=5, pol_hidden_dim=8, critic_hidden_dim=8, batch_size=8,
+                                              buffer_size=200, steps_per_update=4, num_updates=1)
+    options = RunOptions(n_episodes=8, n_seeds=1, chunk_batches=1, checkpoint_every=1, progress=False, plot=False)
+    whole = Run.create(config, options, tmp_path / "whole")
+    whole.train()
+    run = Run.create(config, options, tmp_path / "run")
+    interrupt_after(run, 2)
+    with pytest.raises(KeyboardInterrupt):
+        run.train()
+    resumed = Run.resume(tmp_path / "run")
+    assert resumed.batches_done == 2
+    resumed.train()
+    assert resumed.state.noise is not None and resumed.state.noise.shape == (1, 2, 3, 2)
+    for a, b in zip(jax.tree.leaves(whole.state), jax.tree.leaves(resumed.state)):
+        np.testing.assert_array_equal(a, b)
+    rows = [list(csv.DictReader(open(tmp_path / name / "metrics.csv"))) for name in ("whole", "run")]
+    assert "action_rms_agent0" in rows[0][0]
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_time"} for r in rs]  # noqa: E731
+    assert strip(rows[0]) == strip(rows[1]) and len(rows[0]) == 4

@@ -178,3 +178,30 @@ def test_the_k_sample_baseline_is_unbiased_on_a_quadratic_critic(k):
     if k == 8:  # the spread of one estimate falls as 1 / sqrt(K) (independent draws)
         ratio = est.std(axis=0) / estimates(1, 99).std(axis=0)
         np.testing.assert_allclose(ratio, 1 / np.sqrt(8), rtol=0.05)
+
+
+def test_maddpg_sac_continuous_critic_reads_all_actions_and_its_samples_are_whole_calls():
+    """MADDPG+SAC's concatenating critics with action vectors: ``Q_i = fc3 LReLU(fc2 LReLU(fc1 [BN(o),
+    BN(a)]))`` over every agent's true entries (a loop over agents here), and ``sample_q`` equal to
+    whole calls with agent ``i``'s action replaced."""
+    from maac_jax.methods.critics import ConcatenatingCritics
+
+    with jax.enable_x64(True):
+        critic = ConcatenatingCritics(obs_dims=DIMS, n_actions=U, hidden_dim=HIDDEN, continuous=True,
+                                      action_dims=ADIMS)
+        batch = data(np.random.default_rng(4))
+        cp = critic.init(jax.random.PRNGKey(4), batch.obs, batch.action)["params"]
+        cp = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), cp)
+        own = jnp.asarray(np.random.default_rng(5).uniform(-1, 1, (K, B, A, U)))
+        q, sample_q, _ = critic.apply({"params": cp}, batch.obs, batch.action, own_samples=own)
+        obs, act, p = np.asarray(batch.obs), np.asarray(batch.action), L.to64(cp)
+        o = L.bn_batch(np, np.concatenate([obs[:, j, :d] for j, d in enumerate(DIMS)], axis=1))
+        a = L.bn_batch(np, np.concatenate([act[:, j, :d] for j, d in enumerate(ADIMS)], axis=1))
+        for i in range(A):
+            h = L.lrelu(np, o @ p["fc1"]["obs_kernel"][i] + a @ p["fc1"]["action_kernel"][i] + p["fc1"]["bias"][i])
+            h = L.lrelu(np, h @ p["fc2"]["kernel"][i] + p["fc2"]["bias"][i])
+            np.testing.assert_allclose(q[:, i], (h @ p["fc3"]["kernel"][i] + p["fc3"]["bias"][i])[:, 0], rtol=1e-10)
+            for k in range(K):
+                whole, _, _ = critic.apply({"params": cp}, batch.obs, batch.action.at[:, i].set(own[k, :, i]))
+                np.testing.assert_allclose(sample_q[k, :, i], whole[:, i], rtol=1e-10, atol=1e-12)
+        assert p["fc1"]["action_kernel"].shape == (A, sum(ADIMS), HIDDEN)  # own action included

@@ -16,7 +16,8 @@ action modes::
     python -m pytest -m reference tests/test_reference_mpe.py
 
 Without both variables (or with a checkout that lacks the files) every test
-skips, naming what is missing.  Nothing of the reference code is in this
+fails with a message naming what is missing, as the other reference tests
+do: selected explicitly, they never skip.  Nothing of the reference code is in this
 repository: it is imported from those directories at run time.
 
 Per task (``coop_nav`` = ``simple_spread``, ``ctc`` =
@@ -96,21 +97,21 @@ def _gym_shim() -> dict:
 
 @pytest.fixture(scope="module")
 def fork():
-    """``(MultiAgentEnv, {task: scenario file})`` from the checkouts, or a skip naming what is missing."""
+    """``(MultiAgentEnv, {task: scenario file})`` from the checkouts, or a failure naming what is missing."""
     dirs = {var: os.environ.get(var) for var in ("MPE_REFERENCE_DIR", "MAAC_REFERENCE_DIR")}
     unset = [var for var, path in dirs.items() if not path]
     if unset:
-        pytest.skip(f"set {' and '.join(unset)} (MPE_REFERENCE_DIR: a checkout of "
+        pytest.fail(f"set {' and '.join(unset)} (MPE_REFERENCE_DIR: a checkout of "
                     "https://github.com/shariqiqbal2810/multiagent-particle-envs, MAAC_REFERENCE_DIR: one of "
                     "https://github.com/shariqiqbal2810/MAAC) to run the fork side by side with ours")
     needed = [("MPE_REFERENCE_DIR", os.path.join("multiagent", "environment.py"))] + list(SCENARIOS.values())
     missing = [f"{dirs[var]}/{rel}" for var, rel in needed if not os.path.isfile(os.path.join(dirs[var], rel))]
     if missing:
-        pytest.skip(f"not a checkout of the fork / of MAAC: missing {', '.join(missing)}")
+        pytest.fail(f"not a checkout of the fork / of MAAC: missing {', '.join(missing)}")
     try:
         import seaborn  # noqa: F401  (the fork's core.py imports it, for colours)
     except ImportError:
-        pytest.skip("the fork's multiagent/core.py imports seaborn: pip install seaborn")
+        pytest.fail("the fork's multiagent/core.py imports seaborn: pip install seaborn")
 
     shim = {}
     try:
@@ -119,14 +120,14 @@ def fork():
         try:
             shim = _gym_shim()
         except ImportError:
-            pytest.skip("the fork needs gym, or gymnasium for a shim: pip install gymnasium")
+            pytest.fail("the fork needs gym, or gymnasium for a shim: pip install gymnasium")
     saved = {name: sys.modules.get(name) for name in shim}
     sys.modules.update(shim)
     sys.path.insert(0, dirs["MPE_REFERENCE_DIR"])
     try:
         from multiagent.environment import MultiAgentEnv
     except Exception as e:  # noqa: BLE001
-        pytest.skip(f"cannot import the fork's multiagent.environment from {dirs['MPE_REFERENCE_DIR']}: "
+        pytest.fail(f"cannot import the fork's multiagent.environment from {dirs['MPE_REFERENCE_DIR']}: "
                     f"{type(e).__name__}: {e}")
     finally:
         sys.path.remove(dirs["MPE_REFERENCE_DIR"])

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_jax.protocol import action_sizes, is_continuous
 from maac_jax.methods.base import COUNTERFACTUAL_NEEDS_DISCRETE
 from maac_jax.methods.sac import CriticParts, SACConfig, make_sac_learner
 from maac_jax.networks import BN_EPS, StackedDense, leaky_relu
@@ -35,6 +36,7 @@ class MADDPGSACConfig(SACConfig):
     """
 
     name = "maddpg_sac"
+    continuous_actions = True
     auto_critic_hidden = True
     critic_hidden_dim: int = 0
 
@@ -173,15 +175,27 @@ class ConcatenatingCritics(nn.Module):
     U], {})``.  Parameters: ``fc1`` (:class:`MADDPGInputLayer`), ``fc2``,
     ``fc3`` (:class:`~maac_jax.networks.StackedDense`), all with a leading
     agent axis.
+
+    **Continuous actions** (``continuous``; ``action_dims`` each agent's
+    size): critic ``i`` reads every agent's action vector, its own included
+    (``fan_in = sum(obs_dims) + sum(action_dims)``), and gives one value ``q_i
+    = fc3_i(...)``; ``own_samples [K, B, A, U]`` gives ``sample_q [K, B, A]``,
+    ``Q_i`` with agent ``i``'s action replaced by sample ``k`` (its batch norm
+    on that sample's batch, as ``K`` calls on the replaced batches would).
+    Returns ``(q, sample_q or None, {})``.
     """
 
     obs_dims: Sequence[int]
     n_actions: int
     hidden_dim: int = 128
+    continuous: bool = False
+    action_dims: Sequence[int] | None = None
 
     @nn.compact
-    def __call__(self, obs, actions):
+    def __call__(self, obs, actions, own_samples=None):
         n_batch, n_agents = obs.shape[0], obs.shape[-2]
+        if self.continuous:
+            return self._continuous(obs, actions, own_samples)
         int_actions, onehot = _as_onehot(actions, obs, self.n_actions)
         o, a = joint_inputs(obs, onehot, self.obs_dims)
         a_others = jnp.moveaxis(a[other_agents(n_agents)], 2, 1).reshape(n_agents, n_batch, -1)  # [A, B, (A-1) U]
@@ -189,6 +203,28 @@ class ConcatenatingCritics(nn.Module):
         h = leaky_relu(StackedDense(self.hidden_dim, name="fc2")(h))
         all_q = jnp.swapaxes(StackedDense(self.n_actions, name="fc3")(h), 0, 1)  # [B, A, U]
         return _take_q(all_q, int_actions), all_q, {}
+
+    def _continuous(self, obs, actions, own_samples):
+        n_agents = obs.shape[-2]
+        a_dims = tuple(self.action_dims) if self.action_dims is not None else (self.n_actions,) * n_agents
+        o = _normalise(true_entries(obs, self.obs_dims), axis=0)  # [B, S]
+        fc1 = MADDPGInputLayer(self.hidden_dim, name="fc1")
+        fc2, fc3 = StackedDense(self.hidden_dim, name="fc2"), StackedDense(1, name="fc3")
+
+        def q_of(o_in, a):  # o_in [B', S], a [A, B', sum(a_dims)] -> [A, B']
+            return fc3(leaky_relu(fc2(leaky_relu(fc1(o_in, a)))))[..., 0]
+
+        joint = _normalise(true_entries(actions, a_dims), axis=0)  # [B, sum(a_dims)], the same for every critic
+        q = q_of(o, jnp.broadcast_to(joint[None], (n_agents,) + joint.shape))
+        if own_samples is None:
+            return jnp.swapaxes(q, 0, 1), None, {}
+        k, n_batch = own_samples.shape[0], obs.shape[0]
+        own_row = np.eye(n_agents, dtype=bool)[None, :, None, :, None]  # [1, critic i, 1, agent i's slot, 1]
+        per_critic = jnp.where(own_row, own_samples[:, None], actions[None, None])  # [K, A, B, A, U]
+        a = _normalise(true_entries(per_critic, a_dims), axis=2)  # each sample's batch statistics
+        a = jnp.moveaxis(a, 0, 1).reshape(n_agents, k * n_batch, -1)
+        q_k = q_of(jnp.tile(o, (k, 1)), a).reshape(n_agents, k, n_batch)
+        return jnp.swapaxes(q, 0, 1), jnp.moveaxis(q_k, 0, 2), {}
 
 
 class SharedCritic(nn.Module):
@@ -235,8 +271,10 @@ def maddpg_sac_critic(config, env):
     by the number of agents; the clip stays ``critic_clip_per_agent * N`` over
     all critics together, as for MAAC.
     """
-    return CriticParts(ConcatenatingCritics(obs_dims=tuple(env.obs_dims), n_actions=max(env.n_actions),
-                                            hidden_dim=config.method.critic_hidden_dim))
+    continuous = is_continuous(env)
+    return CriticParts(ConcatenatingCritics(obs_dims=tuple(env.obs_dims), n_actions=max(action_sizes(env)),
+                                            hidden_dim=config.method.critic_hidden_dim, continuous=continuous,
+                                            action_dims=tuple(env.action_dims) if continuous else None))
 
 
 # COMA's critic parameters: all of them are shared by the agents.

@@ -185,9 +185,13 @@ def make_continuous_losses(policy, dist, critic, cfg: LossConfig, n_samples: int
     The regulariser averages the squares of each agent's own policy outputs (``loc`` and raw scale);
     ``entropy`` is the one-sample estimate ``-mean log pi``.
 
-    Choice of ``K`` (default 8): ``python -m benchmarks.baseline_samples`` measures, on a fixed batch,
-    the spread of the policy gradient over draws and the cost of an update iteration for ``K`` in
-    1..32 (``results/benchmarks/baseline_samples.txt``).
+    Choice of ``K`` (default 8): ``python -m benchmarks.baseline_samples`` (Cooperative Navigation,
+    default sizes, batch 1024, after 20 episode batches, 32 draws per ``K``, this 2-core CPU;
+    ``results/benchmarks/baseline_samples.txt``): the policy gradient's relative variance
+    ``E|g - Eg|^2 / |Eg|^2`` is 0.47 at ``K = 1``, 0.41 at 2, 0.35 at 4, 0.34 at 8, 0.30 at 16 and
+    0.33 at 32 (the floor is the draw of the actions themselves), and an update iteration costs
+    1.00, 0.89, 1.03, 1.08, 1.23 and 1.97 times ``K = 1``'s: 8 takes most of the reduction for 8 %
+    more time.  There is no bias to trade: the estimate is unbiased for every ``K``.
     """
     regulariser = regulariser or (lambda aux: 0.0)
     critic_metrics = critic_metrics or (lambda aux: {})
