@@ -78,7 +78,9 @@ def test_a_huge_learning_rate_stops_every_seed_at_its_last_finite_state(tmp_path
     assert [d["seed"] for d in json.loads((run_dir / "summary.json").read_text())["diverged"]] == [0, 1]
 
 
-@pytest.mark.parametrize("method", ["maac", "maddpg", "coma"])  # one of each kind: SAC, MADDPG, on-policy
+@pytest.mark.parametrize("method", ["maac",  # one of each kind: SAC, MADDPG, on-policy (the last two: extended)
+                                    pytest.param("maddpg", marks=pytest.mark.extended),
+                                    pytest.param("coma", marks=pytest.mark.extended)])
 def test_one_diverging_seed_stops_while_its_sibling_equals_a_run_without_it(tmp_path, method):
     config = config_of(method)
     opts = dict(n_episodes=N_EPISODES, chunk_batches=1, checkpoint_every=1, progress=False, plot=False)

@@ -74,10 +74,10 @@ def test_sample_q_equals_whole_critic_calls_with_the_own_action_replaced():
         q_alone, none, _ = critic.apply({"params": cp}, batch.obs, batch.action)
         assert none is None
         np.testing.assert_allclose(q_alone, q, rtol=1e-12)
+        apply = jax.jit(lambda a: critic.apply({"params": cp}, batch.obs, a)[0])  # one compile, 12 calls
         for k in range(K):
             for i in range(A):
-                swapped = batch.action.at[:, i].set(own[k, :, i])
-                whole, _, _ = critic.apply({"params": cp}, batch.obs, swapped)
+                whole = apply(batch.action.at[:, i].set(own[k, :, i]))
                 np.testing.assert_allclose(sample_q[k, :, i], whole[:, i], rtol=1e-10, atol=1e-12)
         # and the transcription's critic agrees with the module
         want = L.continuous_critic_forward(np, L.to64(cp), np.asarray(batch.obs), np.asarray(batch.action), DIMS,
@@ -111,7 +111,7 @@ def test_critic_loss_and_gradient_match_the_loop_in_float64():
 
         mse_want = loop_loss(np, L.to64(cp))
         np.testing.assert_allclose(float(jnp.sum(met["critic_mse"])), mse_want, rtol=1e-10)
-        want_grad = jax.grad(lambda p: loop_loss(jnp, p))(jax.tree.map(jnp.asarray, L.to64(cp)))
+        want_grad = jax.jit(jax.grad(lambda p: loop_loss(jnp, p)))(jax.tree.map(jnp.asarray, L.to64(cp)))
         for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(grad), jax.tree.leaves(want_grad)):
             np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-12, err_msg=jax.tree_util.keystr(path))
         assert float(loss) > float(jnp.sum(met["critic_mse"]))  # the attention penalty is in the loss
@@ -132,8 +132,8 @@ def test_policy_loss_and_gradient_match_the_loop_in_float64():
         p64 = L.to64(pv["params"])
         want = L.continuous_policy_losses(np, p64, p64, L.to64(cp), *args)
         np.testing.assert_allclose(met["policy_loss"], np.asarray(want), rtol=1e-9, atol=1e-12)
-        want_grad = jax.grad(lambda p: sum(L.continuous_policy_losses(
-            jnp, p, p64, L.to64(cp), *args, stop_gradient=jax.lax.stop_gradient)))(jax.tree.map(jnp.asarray, p64))
+        want_grad = jax.jit(jax.grad(lambda p: sum(L.continuous_policy_losses(
+            jnp, p, p64, L.to64(cp), *args, stop_gradient=jax.lax.stop_gradient))))(jax.tree.map(jnp.asarray, p64))
         for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(grad), jax.tree.leaves(want_grad)):
             np.testing.assert_allclose(g, w, rtol=1e-7, atol=1e-12, err_msg=jax.tree_util.keystr(path))
         assert float(jnp.max(jnp.abs(grad["fc1"]["kernel"]))) > 1e-6  # the advantage reaches the policy

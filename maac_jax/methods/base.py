@@ -25,7 +25,8 @@ from flax import struct
 from maac_jax.config import SHARED_FIELDS, MethodConfig, TrainConfig
 
 # COMA's and COMA+SAC's MethodConfig.discrete_only
-COUNTERFACTUAL_NEEDS_DISCRETE = "its counterfactual baseline sums over each agent's actions, which needs a finite set of them"
+COUNTERFACTUAL_NEEDS_DISCRETE = ("its counterfactual baseline sums over each agent's actions, "
+                                 "which needs a finite set of them")
 EVERYTHING = frozenset({"early_ends", "action_counts", "avail_actions"})  # Learner.handles of a method that does it all
 
 
@@ -104,7 +105,9 @@ class Learner(NamedTuple):
         ``early_ends`` (terminal flags in every target), ``action_counts`` (agents with fewer actions
         than the largest count, masked), ``avail_actions`` (``act(..., avail=mask [..., A, U])`` and
         the batches' ``avail``/``next_avail`` respected wherever the method samples or sums over
-        actions).  The trainer refuses an environment that needs what a method does not declare.
+        actions), ``action_sizes`` (continuous actions of different sizes per agent, padding ignored).
+        The trainer refuses an environment that needs what a method does not declare.  Whether a
+        method takes continuous actions at all is its config's ``continuous_actions``.
     """
 
     init: Callable
