@@ -205,3 +205,44 @@ def test_maddpg_sac_continuous_critic_reads_all_actions_and_its_samples_are_whol
                 whole, _, _ = critic.apply({"params": cp}, batch.obs, batch.action.at[:, i].set(own[k, :, i]))
                 np.testing.assert_allclose(sample_q[k, :, i], whole[:, i], rtol=1e-10, atol=1e-12)
         assert p["fc1"]["action_kernel"].shape == (A, sum(ADIMS), HIDDEN)  # own action included
+
+
+def test_a_temperature_of_one_over_the_reward_scale_is_the_fixed_one():
+    """Both losses read ``alpha`` where the fixed form reads ``1 / reward_scale``: passing
+    ``temperature = 1 / reward_scale`` (per agent) gives the same losses and gradients, another value
+    does not."""
+    critic, policy, batch, cp, tcp, pv, tpv = params(6)
+    dist = TanhGaussian(ADIMS)
+    critic_loss, policy_loss = make_continuous_losses(policy, dist, critic, CFG, K)
+    key = jax.random.PRNGKey(3)
+    fixed = jnp.full((A,), 1.0 / CFG.reward_scale)
+    for loss, args in ((critic_loss, (cp, tcp, tpv, batch, key)),
+                       (policy_loss, (pv["params"], pv["batch_stats"], cp, batch.obs, key, None))):
+        a = jax.value_and_grad(lambda p: loss(p, *args[1:])[0])(args[0])
+        b = jax.value_and_grad(lambda p: loss(p, *args[1:], temperature=fixed)[0])(args[0])
+        c = jax.value_and_grad(lambda p: loss(p, *args[1:], temperature=3 * fixed)[0])(args[0])
+        chex.assert_trees_all_close(a, b, rtol=1e-6)
+        assert not np.allclose(float(a[0]), float(c[0]))
+
+
+def test_auto_entropy_moves_log_alpha_by_adams_first_step_towards_the_target():
+    """With ``auto_entropy`` the temperature starts at ``1 / reward_scale`` and the first update iteration
+    moves ``log alpha_i`` by Adam's first step, ``-alpha_lr * sign(H_i - target_i)`` (target
+    ``-action_dims[i]``), here down: the policies' entropy is above ``-2``; a discrete task refuses it."""
+    from maac_jax.methods import get_method
+    from maac_jax.train import make_train
+
+    config = get_method("maac").make_config(
+        env="coop_nav", env_kwargs={"continuous": True}, n_rollouts=2, episode_length=5, pol_hidden_dim=8,
+        critic_hidden_dim=8, attend_heads=2, batch_size=8, buffer_size=100, steps_per_update=10, num_updates=1,
+        auto_entropy=True, alpha_lr=0.01, reward_scale=50.0)
+    trainer = make_train(config)
+    state0 = trainer.init(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.exp(state0.learner.temperature["log_alpha"]), 1 / 50.0, rtol=1e-6)
+    _, m = jax.jit(trainer.run, static_argnums=2)(state0, 0, 1)  # 10 steps x 2 rollouts: one iteration, at t=10
+    assert int(m["updates_in_batch"][0]) == 1 and "temperature" in trainer.metric_names
+    entropy = np.asarray(m["entropy"][0])
+    assert np.all(entropy > -2.0)
+    np.testing.assert_allclose(np.log(np.asarray(m["temperature"][0])), np.log(1 / 50.0) - 0.01, rtol=1e-5)
+    with pytest.raises(ValueError, match="auto_entropy .* needs continuous actions"):
+        make_train(get_method("maac").make_config(env="coop_nav", auto_entropy=True, n_rollouts=2))

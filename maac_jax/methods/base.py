@@ -63,6 +63,9 @@ class ActorCriticState:
       critic_params / target_critic_params: the critic(s) and their targets.
       policy_opt / critic_opt: the optimisers' states (MADDPG's: one per
         agent, stacked on the agent axis).
+      temperature: the SAC family's learned entropy temperature with continuous
+        actions and ``auto_entropy`` (``{"log_alpha": [A], "opt": Adam state}``);
+        ``None`` otherwise (no leaf: every other state is as before).
     """
 
     policy_params: Any
@@ -73,6 +76,7 @@ class ActorCriticState:
     target_critic_params: Any
     policy_opt: Any
     critic_opt: Any
+    temperature: Any = None
 
 
 class Learner(NamedTuple):

@@ -54,6 +54,13 @@ class SACConfig(MethodConfig):
         per transition to estimate the baseline ``b_i = E_{a_i' ~ pi_i}
         Q_i(o, (a_i', a_-i))`` (an unbiased estimate for any ``K``; see
         :func:`make_continuous_losses` for the measured choice).
+      auto_entropy: continuous actions: learn each agent's temperature
+        ``alpha_i`` (in place of the fixed ``1 / reward_scale``, from which it
+        starts) towards the target entropy ``-action_dims[i]`` (the SAC
+        paper's; brax's SAC uses half of it): ``log alpha_i`` takes an Adam
+        step on ``alpha_i sg(H_i - target_i)`` per update iteration, ``H_i =
+        -mean log pi_i`` of the policy update's draws (brax's alpha loss).
+      alpha_lr: that Adam's learning rate (brax's SAC: 3e-4).
     """
 
     pol_hidden_dim: int = 128
@@ -68,9 +75,12 @@ class SACConfig(MethodConfig):
     critic_clip_per_agent: float = 10.0
     policy_clip: float = 0.5
     baseline_samples: int = 8
+    auto_entropy: bool = False
+    alpha_lr: float = 3e-4
 
     def validate(self) -> None:
         require(self, ">=1", "pol_hidden_dim", "baseline_samples")
+        require(self, ">0", "alpha_lr")
         check_critic_hidden(self)
         require(self, ">0", "pi_lr", "q_lr", "reward_scale", "critic_clip_per_agent", "policy_clip")
         require(self, ">=0", "critic_weight_decay", "policy_reg")
@@ -176,7 +186,8 @@ def make_continuous_losses(policy, dist, critic, cfg: LossConfig, n_samples: int
     own_samples=None) -> (q [B, A], sample_q [K, B, A] or None, aux)``.
 
     Critic target, as the discrete one: ``r + gamma Q'(o', a') - log pi'(a') / reward_scale`` with
-    ``a'`` sampled from the target policies.  Policy loss, MAAC's score-function form with the
+    ``a'`` sampled from the target policies (``1 / reward_scale`` is the temperature ``alpha``; both
+    losses take a learned ``temperature [A]`` instead, ``auto_entropy``).  Policy loss, MAAC's score-function form with the
     multi-agent baseline: for all agents' actions ``a ~ pi`` (current policies), ``mean[log pi_i(a_i)
     sg(log pi_i(a_i) / reward_scale - (Q_i(o, a) - b_i))]`` where ``b_i`` is the mean of
     ``Q_i(o, (a_i'^k, a_-i))`` over ``K = n_samples`` fresh draws ``a_i'^k ~ pi_i`` (not reusing
@@ -198,23 +209,26 @@ def make_continuous_losses(policy, dist, critic, cfg: LossConfig, n_samples: int
     out_mask = np.concatenate([dist.mask, dist.mask], axis=1)  # [A, 2U]: loc and scale entries
     counts = None if out_mask.all() else out_mask
 
-    def critic_loss(critic_params, target_critic_params, target_policy_vars, batch: Batch, key):
+    def critic_loss(critic_params, target_critic_params, target_policy_vars, batch: Batch, key, temperature=None):
+        """``temperature`` ``[A]``: the learned ``alpha`` (``auto_entropy``); ``None``: ``1 / reward_scale``."""
+        alpha = 1.0 / cfg.reward_scale if temperature is None else temperature
         next_params, _ = policy.apply(target_policy_vars, batch.next_obs, train=True, mutable=["batch_stats"])
         nxt = dist.sample(next_params, key)
         next_q, _, _ = critic.apply({"params": target_critic_params}, batch.next_obs, nxt.action)
         if batch.terminal is None:
-            target = batch.reward + cfg.gamma * next_q - nxt.log_prob / cfg.reward_scale
+            target = batch.reward + cfg.gamma * next_q - alpha * nxt.log_prob
         else:
             live = 1.0 - batch.terminal[:, None]
-            target = batch.reward + live * (cfg.gamma * next_q - nxt.log_prob / cfg.reward_scale)
+            target = batch.reward + live * (cfg.gamma * next_q - alpha * nxt.log_prob)
         target = jax.lax.stop_gradient(target)
         q, _, aux = critic.apply({"params": critic_params}, batch.obs, batch.action)
         mse = jnp.mean(jnp.square(q - target), axis=0)  # [A]
         loss = jnp.sum(mse) + jnp.sum(regulariser(aux))
         return loss, dict(critic_loss=loss, critic_mse=mse, **critic_metrics(aux))
 
-    def policy_loss(policy_params, policy_stats, critic_params, obs, key, avail=None):
+    def policy_loss(policy_params, policy_stats, critic_params, obs, key, avail=None, temperature=None):
         del avail  # continuous actions have no availability masks
+        alpha = 1.0 / cfg.reward_scale if temperature is None else temperature
         raw, updates = policy.apply(
             {"params": policy_params, "batch_stats": policy_stats}, obs, train=True, mutable=["batch_stats"])
         k_act, k_base = jax.random.split(key)
@@ -224,7 +238,7 @@ def make_continuous_losses(policy, dist, critic, cfg: LossConfig, n_samples: int
         q, sample_q, _ = critic.apply({"params": jax.lax.stop_gradient(critic_params)}, obs, drawn.action,
                                       own_samples=own)
         advantage = q - jnp.mean(sample_q, axis=0)
-        signal = jax.lax.stop_gradient(log_pi / cfg.reward_scale - advantage)
+        signal = jax.lax.stop_gradient(alpha * log_pi - advantage)
         per_agent = jnp.mean(log_pi * signal, axis=0) + cfg.policy_reg * logit_square_mean(raw, counts, (0, 2))
         metrics = dict(policy_loss=per_agent, entropy=-jnp.mean(log_pi, axis=0))
         return jnp.sum(per_agent), (updates["batch_stats"], metrics)
@@ -297,15 +311,26 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         dummy_actions = jnp.zeros((2, n_agents), jnp.int32)
     critic_tx = critic_optimizer(m, n_agents)
     policy_tx = policy_optimizer(m)
+    auto = bool(m.auto_entropy)
+    if auto and not continuous:
+        raise ValueError(f"auto_entropy tunes the temperature of squashed-Gaussian policies: it needs continuous "
+                         f"actions, and {config.env} has discrete ones (its temperature is 1 / reward_scale)")
+    alpha_tx = optax.adam(m.alpha_lr) if auto else None
+    target_entropy = jnp.asarray(dist.entropy_target()) if auto else None
 
     def init(k_pol, k_crit) -> ActorCriticState:
         dummy_obs = jnp.zeros((2, n_agents, obs_dim))
         pvars = policy.init(k_pol, dummy_obs, train=False)
         cparams = critic.init(k_crit, dummy_obs, dummy_actions)["params"]
+        temperature = None
+        if auto:  # alpha starts at the fixed temperature 1 / reward_scale
+            log_alpha = jnp.full((n_agents,), -jnp.log(jnp.asarray(m.reward_scale, jnp.float32)))
+            temperature = dict(log_alpha=log_alpha, opt=alpha_tx.init(log_alpha))
         return ActorCriticState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
                         target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
                         critic_params=cparams, target_critic_params=cparams,
-                        policy_opt=policy_tx.init(pvars["params"]), critic_opt=critic_tx.init(cparams))
+                        policy_opt=policy_tx.init(pvars["params"]), critic_opt=critic_tx.init(cparams),
+                        temperature=temperature)
 
     def act(state: ActorCriticState, obs, key, explore: bool, step=None, avail=None):
         """Actions ``[..., A]`` for observations ``[..., A, D]`` (running BN statistics): sampled from
@@ -326,15 +351,16 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         k_sample, k_critic, k_policy = jax.random.split(key, 3)
         batch = data.sample(k_sample, config.batch_size)
         target_policy = {"params": state.target_policy_params, "batch_stats": state.target_policy_stats}
+        learned = dict(temperature=jnp.exp(state.temperature["log_alpha"])) if auto else {}
         (_, cmet), cgrads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params, state.target_critic_params, target_policy, batch, k_critic)
+            state.critic_params, state.target_critic_params, target_policy, batch, k_critic, **learned)
         cgrads = scale_shared(cgrads, n_agents, critic_parts.shared)
         critic_norm = global_norm(cgrads)
         cupd, critic_opt = critic_tx.update(cgrads, state.critic_opt, state.critic_params)
         critic_params = optax.apply_updates(state.critic_params, cupd)
 
         (_, (policy_stats, pmet)), pgrads = jax.value_and_grad(policy_loss, has_aux=True)(
-            state.policy_params, state.policy_stats, critic_params, batch.obs, k_policy, batch.avail)
+            state.policy_params, state.policy_stats, critic_params, batch.obs, k_policy, batch.avail, **learned)
         policy_norm = per_agent_norm(pgrads)
         pupd, policy_opt = policy_tx.update(pgrads, state.policy_opt, state.policy_params)
         policy_params = optax.apply_updates(state.policy_params, pupd)
@@ -348,10 +374,17 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         metrics = dict(critic_loss=cmet["critic_loss"], critic_grad_norm=critic_norm,
                        policy_loss=pmet["policy_loss"], entropy=pmet["entropy"], policy_grad_norm=policy_norm)
         metrics.update({name: cmet[name] for name in critic_parts.metric_names})
+        if auto:  # brax's alpha loss alpha * sg(H - target): its gradient in log alpha is alpha (H - target)
+            log_alpha, alpha_opt = state.temperature["log_alpha"], state.temperature["opt"]
+            grad = jnp.exp(log_alpha) * (pmet["entropy"] - target_entropy)
+            upd, alpha_opt = alpha_tx.update(grad, alpha_opt, log_alpha)
+            log_alpha = optax.apply_updates(log_alpha, upd)
+            state = state.replace(temperature=dict(log_alpha=log_alpha, opt=alpha_opt))
+            metrics["temperature"] = jnp.exp(log_alpha)
         return state, metrics
 
     names = ("critic_loss", "critic_grad_norm", "policy_loss", "entropy", "policy_grad_norm") \
-        + critic_parts.metric_names
+        + critic_parts.metric_names + (("temperature",) if auto else ())
     return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=names,
                    networks=dict(policy=policy, critic=critic), optimizers=dict(critic=critic_tx, policy=policy_tx),
                    parameters=lambda s: dict(policy=s.policy_params, critic=s.critic_params),
