@@ -8,8 +8,8 @@
 episode time limit with auto-reset.  What the trainer needs from an
 environment is written down in :mod:`envs_jax.protocol` (and checked by
 ``envs_jax.protocol.check_env``).  ``make("jaxmarl:NAME", max_steps=...,
-**kwargs)`` wraps any JaxMARL environment with discrete actions into that
-protocol (:class:`envs_jax.jaxmarl.JaxMARLEnv`; needs the ``jaxmarl`` extra,
+**kwargs)`` wraps any JaxMARL environment with discrete actions (or the
+continuous multi-agent brax tasks, with mujoco 3) into that protocol (:class:`envs_jax.jaxmarl.JaxMARLEnv`; needs the ``jaxmarl`` extra,
 imported only then), e.g. ``make("jaxmarl:MPE_simple_spread_v3",
 max_steps=25)`` or ``make("jaxmarl:HeuristicEnemySMAX", scenario="3m")``.
 """

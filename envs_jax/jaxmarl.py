@@ -1,4 +1,4 @@
-"""Any JaxMARL environment with discrete actions as an environment of the protocol.
+"""Any JaxMARL environment with discrete actions, or MA-brax's continuous ones, as an environment of the protocol.
 
 >>> env = envs_jax.make("jaxmarl:MPE_simple_spread_v3", max_steps=25)
 >>> env = envs_jax.make("jaxmarl:HeuristicEnemySMAX", scenario="3m", max_steps=100)
@@ -48,9 +48,28 @@ but the noise scales are 0 by default, so its steps do not depend on the key
 The agents of ``MPE_simple_speaker_listener_v4`` have 3 and 5 actions, of
 ``MPE_simple_reference_v3`` 50 (5 moves x 10 words).
 
+Multi-agent brax (``ant_4x2``, ``halfcheetah_6x1``, ``walker2d_2x3``,
+``hopper_3x1``, ``humanoid_9|8``; JaxMARL's ``mabrax``, on brax): continuous
+actions (``continuous_actions``, ``action_dims`` from the ``Box(-1, 1)``
+spaces; actions float32 ``[A, max(action_dims)]``, agent ``i`` given its
+first ``action_dims[i]``), the team reward for every agent, ``done`` the
+task's termination (the ant and walker fall; halfcheetah never ends, so
+``ends_early`` is False for it).  It is built with ``auto_reset=False`` (with
+brax's auto-reset, ``step_env`` would return the stored first observation at
+an episode's end instead of the true last one) and ``episode_length=None``
+(no brax time limit: :class:`~envs_jax.base.TimeLimit` applies ``max_steps``,
+default 1,000, brax's), so neither may be given.  brax 0.14.2 needs mujoco
+3.x (it reads ``MjModel.geom_solmix``, which mujoco 4 removed): with mujoco 4
+installed these names are refused in one line naming the pin (``pip install
+-e '.[mabrax]'``: mujoco and mujoco-mjx 3.17.0).  JaxMARL's observation
+mapping of ``halfcheetah_6x1`` reads one slot late past index 0 (its indices
+fit an observation with the x position, which brax drops); it is used as
+JaxMARL has it.
+
 Errors are one-line ``ValueError``: jaxmarl not installed, an unknown name,
 bad keyword arguments (also unknown ones, which JaxMARL's MPE constructors
-would silently ignore), an unknown SMAX map, non-Discrete action spaces.
+would silently ignore), an unknown SMAX map, action spaces that are neither
+all Discrete nor all ``Box(-1, 1)``, MA-brax on mujoco 4.
 """
 from __future__ import annotations
 
@@ -67,6 +86,10 @@ from flax import struct
 from envs_jax.base import check_count
 
 SMAX_FAMILY = ("SMAX", "HeuristicEnemySMAX", "LearnedPolicyEnemySMAX")
+MABRAX_FAMILY = ("ant_4x2", "halfcheetah_6x1", "hopper_3x1", "humanoid_9|8", "walker2d_2x3")
+MABRAX_NEVER_ENDS = ("halfcheetah_6x1",)  # no termination in brax's task
+MABRAX_MAX_STEPS = 1000  # brax's episode length, the default time limit of the MA-brax tasks
+MABRAX_PIN = "pip install -e '.[mabrax]' (mujoco and mujoco-mjx 3.17.0)"
 DEFAULT_MAX_STEPS = 25  # used when the environment has no max_steps of its own
 
 
@@ -174,6 +197,10 @@ class JaxMARLEnv:
         self.name = name
         self.kwargs = dict(kwargs)
         kwargs = dict(kwargs)
+        if name in MABRAX_FAMILY:
+            kwargs = self._mabrax_kwargs(name, kwargs)
+            if max_steps is None:
+                max_steps = MABRAX_MAX_STEPS
         if name in SMAX_FAMILY and isinstance(kwargs.get("scenario"), str):
             from jaxmarl.environments.smax import map_name_to_scenario
             from jaxmarl.environments.smax.smax_env import MAP_NAME_TO_SCENARIO
@@ -189,13 +216,14 @@ class JaxMARLEnv:
         from jaxmarl.environments.smax.heuristic_enemy_smax_env import EnemySMAX
         from jaxmarl.environments.smax.smax_env import SMAX
 
-        self._family = "mpe" if isinstance(env, SimpleMPE) else "smax" if isinstance(env, (SMAX, EnemySMAX)) else ""
+        self._family = ("mpe" if isinstance(env, SimpleMPE) else "smax" if isinstance(env, (SMAX, EnemySMAX))
+                        else "mabrax" if name in MABRAX_FAMILY else "")
         if self._family == "mpe":
             unknown = _mpe_unknown_keywords(env, kwargs)
             if unknown:
                 raise ValueError(f"bad keyword arguments for JaxMARL environment {name}: unexpected keyword "
                                  f"argument(s) {', '.join(map(repr, unknown))} (JaxMARL's MPE would ignore them)")
-        self._check_actions(env, Discrete, Box)
+        self.continuous_actions = self._check_actions(env, Discrete, Box)
 
         own = getattr(env, "max_steps", None)
         if max_steps is None:
@@ -213,9 +241,12 @@ class JaxMARLEnv:
         self.n_agents = len(self.agents)
         self.obs_dims = tuple(self._obs_dim(env, a) for a in self.agents)
         self.max_obs_dim = max(self.obs_dims)
-        self.n_actions = tuple(int(env.action_space(a).n) for a in self.agents)
+        if self.continuous_actions:
+            self.action_dims = tuple(int(np.atleast_1d(env.action_space(a).shape)[0]) for a in self.agents)
+        else:
+            self.n_actions = tuple(int(env.action_space(a).n) for a in self.agents)
         self.default_params = JaxMARLParams(max_steps=int(max_steps))
-        self.ends_early = self._family != "mpe"
+        self.ends_early = self._family != "mpe" and name not in MABRAX_NEVER_ENDS
         self.has_avail_actions = getattr(type(env), "get_avail_actions", None) is not MultiAgentEnv.get_avail_actions
         self.reports_win = self._family == "smax"
         if self.has_avail_actions:  # otherwise absent, as the protocol's optional capability
@@ -247,14 +278,42 @@ class JaxMARLEnv:
         except Exception as e:  # noqa: BLE001 - reported in one line
             raise ValueError(f"JaxMARL environment {name} could not be built: {type(e).__name__}: {_line(e)}") from None
 
-    def _check_actions(self, env, Discrete, Box):
-        for a in env.agents:
-            space = env.action_space(a)
-            if isinstance(space, Discrete):
-                continue
-            kind = "continuous" if isinstance(space, Box) else "non-Discrete"
-            raise ValueError(f"{self.name} has {kind} actions (agent {a}: {_space(space)}); "
-                             f"the methods here need discrete actions")
+    @staticmethod
+    def _mabrax_kwargs(name: str, kwargs: dict) -> dict:
+        """An MA-brax task's constructor keywords: no brax auto-reset, no brax time limit; mujoco 3 checked."""
+        for key, why in (("auto_reset", "the trainer resets episodes itself (brax's auto-reset would hide the "
+                                        "true last observation)"),
+                         ("episode_length", "give the time limit as max_steps (the trainer's time limit)")):
+            if key in kwargs:
+                raise ValueError(f"JaxMARL environment {name}: {key} cannot be given: {why}")
+        try:
+            import mujoco
+        except ImportError as e:
+            raise ValueError(f"JaxMARL environment {name} needs brax and mujoco ({_line(e)}): {MABRAX_PIN}") from None
+        if int(str(mujoco.__version__).split(".")[0]) >= 4:
+            raise ValueError(f"JaxMARL environment {name} needs mujoco 3.x, found {mujoco.__version__} (brax 0.14.2 "
+                             f"reads MjModel.geom_solmix, which mujoco 4 removed): {MABRAX_PIN}")
+        return {**kwargs, "auto_reset": False, "episode_length": None}
+
+    def _check_actions(self, env, Discrete, Box) -> bool:
+        """Whether the actions are continuous: all ``Discrete`` (False) or all ``Box(-1, 1)`` vectors (True);
+        anything else is a one-line error."""
+        spaces = [(a, env.action_space(a)) for a in env.agents]
+        if all(isinstance(space, Discrete) for _, space in spaces):
+            return False
+        for a, space in spaces:
+            if not isinstance(space, Box):
+                kind = "mixed discrete and continuous" if isinstance(space, Discrete) else "non-Discrete"
+                if any(isinstance(s, Box) for _, s in spaces) and isinstance(space, Discrete):
+                    raise ValueError(f"{self.name} has {kind} actions (agent {a}: {_space(space)}); the methods "
+                                     f"here need all agents' actions discrete, or all continuous in [-1, 1]")
+                raise ValueError(f"{self.name} has {kind} actions (agent {a}: {_space(space)}); "
+                                 f"the methods here need discrete actions, or continuous ones in [-1, 1]")
+            low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+            if len(np.atleast_1d(space.shape)) != 1 or not (np.all(low == -1.0) and np.all(high == 1.0)):
+                raise ValueError(f"{self.name} has continuous actions outside [-1, 1] (agent {a}: {_space(space)}); "
+                                 f"the methods here emit action vectors in [-1, 1]")
+        return True
 
     def _obs_dim(self, env, agent) -> int:
         shape = getattr(env.observation_space(agent), "shape", None)
@@ -283,9 +342,18 @@ class JaxMARLEnv:
     def step(self, key: jax.Array, state: JaxMARLState, actions: jax.Array, params: JaxMARLParams | None = None):
         """``(obs, state, reward [A], done [A], info)``: JaxMARL's ``step_env(key, ...)``, never resetting."""
         params = self._params(params)
-        actions = jnp.asarray(actions, jnp.int32)
-        obs, inner, rewards, dones, jm_info = self.jaxmarl_env.step_env(
-            key, state.inner, {a: actions[i] for i, a in enumerate(self.agents)})
+        if self.continuous_actions:  # [A, max(action_dims)]: agent i's own entries
+            width = max(self.action_dims)
+            if not jnp.issubdtype(jnp.asarray(actions).dtype, jnp.floating) or jnp.shape(actions) != (self.n_agents,
+                                                                                                      width):
+                raise ValueError(f"{self.name} takes float action vectors [{self.n_agents}, {width}], got "
+                                 f"{jnp.asarray(actions).dtype}{list(jnp.shape(actions))}")
+            actions = jnp.asarray(actions, jnp.float32)
+            per_agent = {a: actions[i, :d] for i, (a, d) in enumerate(zip(self.agents, self.action_dims))}
+        else:
+            actions = jnp.asarray(actions, jnp.int32)
+            per_agent = {a: actions[i] for i, a in enumerate(self.agents)}
+        obs, inner, rewards, dones, jm_info = self.jaxmarl_env.step_env(key, state.inner, per_agent)
         t = state.t + 1
         info = self._info(jm_info)
         if self._family == "mpe":

@@ -1,7 +1,8 @@
 """The environment protocol: what the trainer needs from a multi-agent environment.
 
-The paper's three particle scenarios satisfy it, and so does any JaxMARL
-environment with discrete actions through :mod:`envs_jax.jaxmarl`.  An
+The paper's three particle scenarios satisfy it (discrete, or continuous with
+``continuous=True``), and so does any JaxMARL environment with discrete
+actions, and the multi-agent brax tasks, through :mod:`envs_jax.jaxmarl`.  An
 environment is an object with
 
 Sizes (static, Python values):

@@ -266,8 +266,10 @@ def test_smax_both_teams_and_avail_padding():
                                                  "MPE_simple_spread_v3", "'num_agent'"]),
     ("HeuristicEnemySMAX", dict(scenario="4m"), ["unknown SMAX map '4m'", "3m", "5m_vs_6m"]),
     ("MPE_simple_spread_v3", dict(action_type="Continuous"), [
-        "MPE_simple_spread_v3 has continuous actions (agent agent_0: Box(", "need discrete actions"]),
-    ("SMAX", dict(scenario="3m", action_type="continuous"), ["SMAX has continuous actions (agent ally_0: Box("]),
+        "MPE_simple_spread_v3 has continuous actions outside [-1, 1] (agent agent_0: Box(low=0.0, high=1.0",
+        "emit action vectors in [-1, 1]"]),
+    ("SMAX", dict(scenario="3m", action_type="continuous"), [
+        "SMAX has continuous actions outside [-1, 1] (agent ally_0: Box("]),
     ("MPE_simple_spread_v3", dict(max_steps=0), ["MPE_simple_spread_v3", "max_steps must be >= 1"]),
 ])
 def test_bad_inputs(name, kwargs, words):
@@ -301,3 +303,55 @@ def test_import_without_jaxmarl():
                          env={**os.environ, "PYTHONPATH": str(root), "JAX_PLATFORMS": "cpu"})
     assert out.returncode == 0, out.stderr
     assert "pip install -e '.[jaxmarl]'" in out.stdout and "jaxmarl" in out.stdout
+
+
+
+# ---------------------------------------------------------------- multi-agent brax
+def _mujoco_major() -> int:
+    import mujoco
+
+    return int(str(mujoco.__version__).split(".")[0])
+
+
+def test_mabrax_needs_mujoco_3_and_then_follows_the_protocol():
+    """On mujoco 4 (what ``brax>=0.14.2`` installs by default) an MA-brax task is refused in one line
+    naming the pin; on mujoco 3 (``pip install -e '.[mabrax]'``) ``ant_4x2`` follows the protocol with
+    continuous actions, and one step is JaxMARL's ``step_env`` on the same key and the per-agent actions."""
+    if _mujoco_major() >= 4:
+        with pytest.raises(ValueError) as e:
+            envs_jax.make("jaxmarl:ant_4x2")
+        msg = str(e.value)
+        assert "\n" not in msg and "needs mujoco 3.x" in msg and "geom_solmix" in msg and "[mabrax]" in msg
+        return
+    env = envs_jax.make("jaxmarl:ant_4x2", max_steps=30)
+    check_env(env)
+    assert env.continuous_actions and env.action_dims == (2,) * 4 and env.obs_dims == (18,) * 4
+    assert env.ends_early and not env.has_avail_actions and env.default_params.max_steps == 30
+    assert not hasattr(env, "n_actions")
+    assert env.jaxmarl_env.auto_reset is False and env.jaxmarl_env.episode_length is None
+    assert envs_jax.make("jaxmarl:halfcheetah_6x1").ends_early is False
+    assert envs_jax.make("jaxmarl:walker2d_2x3").default_params.max_steps == 1000
+    key = jax.random.PRNGKey(0)
+    obs, state = env.reset(key)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (4, 2), minval=-1, maxval=1)
+    obs2, state2, reward, done, _ = jax.jit(env.step)(key, state, actions)
+    their_obs, _, their_reward, their_done, _ = jax.jit(env.jaxmarl_env.step_env)(
+        key, state.inner, {a: actions[i] for i, a in enumerate(env.agents)})
+    for i, a in enumerate(env.agents):
+        np.testing.assert_allclose(obs2[i], their_obs[a], rtol=1e-6)
+        np.testing.assert_allclose(reward[i], their_reward[a], rtol=1e-6)
+    assert bool(done[0]) == bool(their_done["__all__"]) and int(state2.t) == 1
+    with pytest.raises(ValueError, match=r"ant_4x2 takes float action vectors \[4, 2\], got int32\[4\]"):
+        jax.jit(env.step)(key, state, jnp.zeros((4,), jnp.int32))  # discrete actions for a continuous task
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    (dict(auto_reset=True), "auto_reset cannot be given"),
+    (dict(episode_length=100), "give the time limit as max_steps"),
+])
+def test_mabrax_refuses_its_own_reset_and_time_limit(kwargs, words):
+    with pytest.raises(ValueError) as e:
+        envs_jax.make("jaxmarl:ant_4x2", **kwargs)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert words in msg  # checked before the mujoco version: on mujoco 4 too
