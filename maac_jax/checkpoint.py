@@ -18,6 +18,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import flax.serialization
 import jax
 import orbax.checkpoint as ocp
 
@@ -166,20 +167,79 @@ class Checkpointer:
             items["buffer"] = ocp.args.StandardRestore(_abstract(like.buffer))
         try:
             restored = self.manager.restore(step, args=ocp.args.Composite(**items))
+            state = restored.state
+            buffer = restored.buffer if load_buffer else None
         except Exception as e:
             first = str(e).splitlines()[0] if str(e) else ""
-            raise CheckpointError(
-                f"checkpoint {path} is corrupt or does not match the expected state "
-                f"({type(e).__name__}: {first[:300]})") from None
-        state = restored.state
+            error = CheckpointError(f"checkpoint {path} is corrupt or does not match the expected state "
+                                    f"({type(e).__name__}: {first[:300]})")
+            state = self._restore_older(step, like.replace(buffer=None))  # a state saved before a field was added
+            if state is None:
+                raise error from None
+            buffer = None
+            if load_buffer:
+                try:
+                    buffer = self.manager.restore(step, args=ocp.args.Composite(buffer=items["buffer"])).buffer
+                except Exception:  # noqa: BLE001 - the first error says what is wrong
+                    raise error from None
         _check_shapes(path, like.replace(buffer=None), state)
-        if load_buffer:
-            buffer = restored.buffer
-        else:
+        if not load_buffer:
             buffer = fresh_buffer() if fresh_buffer is not None else like.buffer
         if load_buffer:
             _check_shapes(path, like.buffer, buffer)
         return state.replace(buffer=buffer), meta
+
+
+    def _restore_older(self, step: int, like):
+        """``like``'s state from a checkpoint written before some of its fields existed, or ``None``.
+
+        A field added to a state class with a ``None`` default (``TrainState.noise``,
+        ``ActorCriticState.temperature``: absent from every run that does not use it) is not in
+        older checkpoints, whose tree orbax then refuses to restore into the new class.  The saved
+        tree is read as it is and every missing entry that ``like`` holds as ``None`` is filled in;
+        any other difference gives ``None`` (the caller's error).
+        """
+        try:
+            raw = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore())).state
+            filled = _fill_missing_nones(raw, flax.serialization.to_state_dict(like))
+            if filled is None:
+                return None
+            return flax.serialization.from_state_dict(like, filled)
+        except Exception:  # noqa: BLE001 - the caller reports the original error
+            return None
+
+
+_MISMATCH = object()
+
+
+def _fill_missing_nones(saved, want):
+    """``saved`` (nested dicts) with the keys of ``want`` that it lacks and ``want`` holds as ``None``
+    added as ``None``; ``None`` if they differ in any other way (a key, a leaf missing or ``None``)."""
+    out = _filled(saved, want)
+    return None if out is _MISMATCH else out
+
+
+def _filled(saved, want):
+    if not isinstance(want, dict):
+        return _MISMATCH if (saved is None) != (want is None) else saved
+    if isinstance(saved, (list, tuple)):  # orbax gives back tuples (optax states) as lists, flax as '0', '1', ...
+        saved = {str(i): v for i, v in enumerate(saved)}
+    if saved is None and not want:  # an empty node (optax's EmptyState) comes back as None
+        return {}
+    if not isinstance(saved, dict) or set(saved) - set(want):
+        return _MISMATCH
+    out = {}
+    for key, value in want.items():
+        if key not in saved:
+            if value is not None:
+                return _MISMATCH
+            out[key] = None
+            continue
+        sub = _filled(saved[key], value)
+        if sub is _MISMATCH:
+            return _MISMATCH
+        out[key] = sub
+    return out
 
 
 def _check_shapes(path, like, got) -> None:

@@ -232,3 +232,62 @@ def test_run_length_is_a_host_option_outside_the_compiled_program(uninterrupted)
     assert uninterrupted.options.n_batches(CFG) == 9
     _, metrics = jax.eval_shape(lambda key: trainer.train(key, 9), jax.random.PRNGKey(0))
     assert metrics["episode_return"].shape[0] == 9
+
+
+def test_a_checkpoint_from_before_a_none_field_was_added_still_restores(tmp_path, uninterrupted):
+    """``TrainState.noise`` and ``ActorCriticState.temperature`` were added (``None`` unless used) after
+    runs had been checkpointed without them: such a checkpoint (written here from look-alike classes
+    without the two fields, as the older code wrote it) restores into today's classes, the missing
+    fields ``None``, every array equal, and the run resumes from it; a checkpoint lacking a field that
+    is not ``None`` stays an error."""
+    from flax import struct
+
+    @struct.dataclass
+    class OlderLearner:
+        policy_params: object
+        policy_stats: object
+        target_policy_params: object
+        target_policy_stats: object
+        critic_params: object
+        target_critic_params: object
+        policy_opt: object
+        critic_opt: object
+
+    @struct.dataclass
+    class OlderState:
+        learner: object
+        buffer: object
+        env_state: object
+        obs: object
+        key: object
+        step: object
+        n_updates: object
+        hypers: object = None
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(uninterrupted.run_dir, run_dir)
+    state = uninterrupted.state
+    older_learner = OlderLearner(**{f: getattr(state.learner, f) for f in OlderLearner.__dataclass_fields__})
+    older = OlderState(learner=older_learner, **{f: getattr(state, f) for f in OlderState.__dataclass_fields__
+                                                  if f != "learner"})
+    checkpoints = Checkpointer(run_dir / "checkpoints")
+    _, meta = checkpoints.read_meta()
+    shutil.rmtree(run_dir / "checkpoints")
+    checkpoints = Checkpointer(run_dir / "checkpoints")
+    checkpoints.save(9, older, {k: v for k, v in meta.items() if k not in ("format_version", "has_buffer")})
+    checkpoints.close()
+    saved_tree = json.loads((run_dir / "checkpoints" / "9" / "state" / "_METADATA").read_text())["tree_metadata"]
+    assert not any("noise" in k or "temperature" in k for k in saved_tree)  # really the older layout
+
+    restored, _ = Checkpointer(run_dir / "checkpoints").restore(jax.eval_shape(lambda: state))
+    assert restored.noise is None and restored.learner.temperature is None
+    assert same(restored, state)
+    resumed = Run.resume(run_dir)
+    assert resumed.batches_done == 9 and same(resumed.state, state)
+
+    lacking = OlderState(learner=older_learner, **{f: getattr(state, f) for f in OlderState.__dataclass_fields__
+                                                   if f != "learner"}).replace(n_updates=None)
+    other = tmp_path / "lacking"
+    Checkpointer(other).save(1, lacking, {}, save_buffer=False)
+    with pytest.raises(CheckpointError, match="corrupt or does not match"):
+        Checkpointer(other).restore(jax.eval_shape(lambda: state), with_buffer=False)
