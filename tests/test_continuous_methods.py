@@ -64,6 +64,7 @@ def test_a_discrete_run_is_not_resumed_as_continuous(tmp_path, capsys):
     assert "cannot change --continuous (saved False, given True)" in err and "\n" not in err
 
 
+@pytest.mark.extended  # the generic resume is the default suite's (tests/test_checkpoint.py); this adds the noise
 def test_a_continuous_maddpg_run_resumes_exactly_with_its_noise(tmp_path):
     """MADDPG with continuous actions carries an OU state per rollout (``TrainState.noise``): a run
     interrupted after 2 of 4 batches and resumed from its checkpoint ends bit for bit where the

@@ -211,18 +211,19 @@ def test_a_temperature_of_one_over_the_reward_scale_is_the_fixed_one():
     """Both losses read ``alpha`` where the fixed form reads ``1 / reward_scale``: passing
     ``temperature = 1 / reward_scale`` (per agent) gives the same losses and gradients, another value
     does not."""
-    critic, policy, batch, cp, tcp, pv, tpv = params(6)
-    dist = TanhGaussian(ADIMS)
-    critic_loss, policy_loss = make_continuous_losses(policy, dist, critic, CFG, K)
-    key = jax.random.PRNGKey(3)
-    fixed = jnp.full((A,), 1.0 / CFG.reward_scale)
-    for loss, args in ((critic_loss, (cp, tcp, tpv, batch, key)),
-                       (policy_loss, (pv["params"], pv["batch_stats"], cp, batch.obs, key, None))):
-        a = jax.value_and_grad(lambda p: loss(p, *args[1:])[0])(args[0])
-        b = jax.value_and_grad(lambda p: loss(p, *args[1:], temperature=fixed)[0])(args[0])
-        c = jax.value_and_grad(lambda p: loss(p, *args[1:], temperature=3 * fixed)[0])(args[0])
-        chex.assert_trees_all_close(a, b, rtol=1e-6)
-        assert not np.allclose(float(a[0]), float(c[0]))
+    with jax.enable_x64(True):
+        critic, policy, batch, cp, tcp, pv, tpv = params(6)
+        dist = TanhGaussian(ADIMS)
+        critic_loss, policy_loss = make_continuous_losses(policy, dist, critic, CFG, K)
+        key = jax.random.PRNGKey(3)
+        fixed = jnp.full((A,), 1.0 / CFG.reward_scale)
+        for loss, args in ((critic_loss, (cp, tcp, tpv, batch, key)),
+                           (policy_loss, (pv["params"], pv["batch_stats"], cp, batch.obs, key, None))):
+            a = jax.value_and_grad(lambda p: loss(p, *args[1:])[0])(args[0])
+            b = jax.value_and_grad(lambda p: loss(p, *args[1:], temperature=fixed)[0])(args[0])
+            c = jax.value_and_grad(lambda p: loss(p, *args[1:], temperature=3 * fixed)[0])(args[0])
+            chex.assert_trees_all_close(a, b, rtol=1e-10)
+            assert not np.allclose(float(a[0]), float(c[0]))
 
 
 def test_auto_entropy_moves_log_alpha_by_adams_first_step_towards_the_target():
