@@ -36,12 +36,11 @@ from __future__ import annotations
 
 from typing import NamedTuple, Sequence
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from maac_jax.networks import AgentBatchNorm, StackedDense, leaky_relu
+from maac_jax.networks import Policies
 
 MIN_STD = 1e-3  # brax's default floor on the Gaussian's standard deviation
 OU_THETA = 0.15
@@ -109,24 +108,13 @@ class TanhGaussian:
         return -np.asarray(self.action_dims, np.float32)
 
 
-class GaussianPolicies(nn.Module):
-    """All agents' squashed-Gaussian policies: MAAC's trunk (BN -> hidden -> LReLU -> hidden -> LReLU) and a
-    ``2 U`` head (:class:`TanhGaussian`'s parameters).
+def gaussian_policies(obs_dims: Sequence[int], action_dims: Sequence[int], hidden_dim: int = 128) -> Policies:
+    """All agents' squashed-Gaussian policies: MAAC's policy network (:class:`~maac_jax.networks.Policies`:
+    BN -> hidden -> LReLU -> hidden -> LReLU) with a ``2 U`` head, :class:`TanhGaussian`'s parameters.
 
     Call with ``obs [B, A, D]`` and ``train``; returns ``[B, A, 2 U]``.
     """
-
-    obs_dims: Sequence[int]
-    action_dims: Sequence[int]
-    hidden_dim: int = 128
-
-    @nn.compact
-    def __call__(self, obs, train: bool = False):
-        x = jnp.swapaxes(obs, 0, 1)  # agent-major [A, B, D]
-        x = AgentBatchNorm(name="input_norm")(x, train)
-        x = leaky_relu(StackedDense(self.hidden_dim, fan_in=self.obs_dims, in_dims=self.obs_dims, name="fc1")(x))
-        x = leaky_relu(StackedDense(self.hidden_dim, name="fc2")(x))
-        return jnp.swapaxes(StackedDense(2 * max(self.action_dims), name="fc3")(x), 0, 1)
+    return Policies(obs_dims=tuple(obs_dims), n_actions=2 * max(action_dims), hidden_dim=hidden_dim)
 
 
 # ------------------------------------------------------------- OU exploration

@@ -105,7 +105,7 @@ def test_the_sample_is_reparameterised():
 
 def test_gaussian_policies_shapes_and_padded_inputs():
     obs_dims = (3, 5)
-    net = C.GaussianPolicies(obs_dims=obs_dims, action_dims=(2, 4), hidden_dim=8)
+    net = C.gaussian_policies(obs_dims=obs_dims, action_dims=(2, 4), hidden_dim=8)
     obs = jax.random.normal(jax.random.PRNGKey(0), (6, 2, 5))
     variables = net.init(jax.random.PRNGKey(1), obs, train=False)
     out = net.apply(variables, obs, train=False)

@@ -23,7 +23,7 @@ import pytest
 
 import maac_loops as L
 from maac_jax.buffer import Batch
-from maac_jax.continuous import GaussianPolicies, TanhGaussian
+from maac_jax.continuous import TanhGaussian, gaussian_policies
 from maac_jax.methods.maac import AttentionCritic, attention_regulariser
 from maac_jax.methods.sac import LossConfig, make_continuous_losses
 
@@ -35,7 +35,7 @@ CFG = LossConfig(gamma=0.95, reward_scale=10.0, policy_reg=1e-3)
 def nets():
     critic = AttentionCritic(obs_dims=DIMS, n_actions=U, hidden_dim=HIDDEN, attend_heads=HEADS, continuous=True,
                              action_dims=ADIMS)
-    policy = GaussianPolicies(obs_dims=DIMS, action_dims=ADIMS, hidden_dim=HIDDEN)
+    policy = gaussian_policies(obs_dims=DIMS, action_dims=ADIMS, hidden_dim=HIDDEN)
     return critic, policy
 
 

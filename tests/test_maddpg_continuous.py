@@ -26,7 +26,7 @@ from maac_jax import continuous as C
 from maac_jax.buffer import Batch
 from maac_jax.methods import get_method
 from maac_jax.train import make_train
-from test_maddpg_update import (A, AgentBatches, B, DIMS, U, W, adam_of, agent_keys, assert_tree_close, learner_of,
+from test_maddpg_update import (A, AgentBatches, B, DIMS, U, W, agent_keys, assert_matches_the_loop, learner_of,
                                 loop_update, make_config, start_state)
 
 
@@ -63,22 +63,8 @@ def test_whole_continuous_update_iteration_matches_the_loop_in_float64(method, r
         data = AgentBatches([ks for ks, _ in keys], batches)
         new, metrics = jax.jit(lambda s: learner.update_iteration(s, data, key))(state)
         want, want_metrics = loop_update(cfg, method, state, batches, [None] * A, continuous=True)
-    got = learner_of(new)
-    for name in ("critic_params", "target_critic_params", "policy_params", "target_policy_params",
-                 "policy_stats", "target_policy_stats"):
-        assert_tree_close(getattr(got, name), want[name], name)
-    for name in ("policy_opt", "critic_opt"):
-        adam = adam_of(getattr(got, name))
-        np.testing.assert_array_equal(adam.count, want[name][0], err_msg=name)
-        assert_tree_close(adam.mu, want[name][1], f"{name}.mu")
-        assert_tree_close(adam.nu, want[name][2], f"{name}.nu")
-    assert set(metrics) == set(want_metrics) == set(learner.metric_names)
     assert "action_rms" in metrics and "entropy" not in metrics
-    for name, value in want_metrics.items():
-        np.testing.assert_allclose(np.asarray(metrics[name]), value, rtol=1e-8, atol=1e-10, err_msg=name)
-    for kind, clip in (("critic", cfg.critic_clip), ("policy", cfg.policy_clip)):  # not vacuous: both cases
-        norms = want_metrics[f"{kind}_grad_norm"]
-        assert np.any(norms > clip) and np.any(norms < clip), (kind, norms)
+    assert_matches_the_loop(learner_of(new), metrics, want, want_metrics, learner, cfg)
 
 
 def test_tanh_head_init_and_acting():

@@ -242,6 +242,25 @@ def assert_tree_close(got, want, what):
         np.testing.assert_allclose(np.asarray(g), w, **TOL, err_msg=f"{what}{jax.tree_util.keystr(path)}")
 
 
+def assert_matches_the_loop(got, metrics, want, want_metrics, learner, cfg):
+    """Every new parameter, target, statistic, Adam moment and count, and every metric, against the loop's;
+    and not vacuously: in the critics and in the policies some gradients were clipped and some not."""
+    for name in ("critic_params", "target_critic_params", "policy_params", "target_policy_params",
+                 "policy_stats", "target_policy_stats"):
+        assert_tree_close(getattr(got, name), want[name], name)
+    for name in ("policy_opt", "critic_opt"):
+        adam = adam_of(getattr(got, name))
+        np.testing.assert_array_equal(adam.count, want[name][0], err_msg=name)
+        assert_tree_close(adam.mu, want[name][1], f"{name}.mu")
+        assert_tree_close(adam.nu, want[name][2], f"{name}.nu")
+    assert set(metrics) == set(want_metrics) == set(learner.metric_names)
+    for name, value in want_metrics.items():
+        np.testing.assert_allclose(np.asarray(metrics[name]), value, **TOL, err_msg=name)
+    for kind, clip in (("critic", cfg.critic_clip), ("policy", cfg.policy_clip)):
+        norms = want_metrics[f"{kind}_grad_norm"]
+        assert np.any(norms > clip) and np.any(norms < clip), (kind, norms)
+
+
 # ----------------------------------------------------------------------------
 # The test
 
@@ -267,21 +286,6 @@ def test_whole_update_iteration_matches_the_loop_in_float64(method, rule):
         assert gumbels[0].dtype == jnp.float64 and learner_of(new).policy_params["fc1"]["kernel"].dtype == jnp.float64
         want, want_metrics = loop_update(cfg, method, state, batches, gumbels)
     got = learner_of(new)
-    for name in ("critic_params", "target_critic_params", "policy_params", "target_policy_params",
-                 "policy_stats", "target_policy_stats"):
-        assert_tree_close(getattr(got, name), want[name], name)
-    for name in ("policy_opt", "critic_opt"):
-        adam = adam_of(getattr(got, name))
-        np.testing.assert_array_equal(adam.count, want[name][0], err_msg=name)
-        assert_tree_close(adam.mu, want[name][1], f"{name}.mu")
-        assert_tree_close(adam.nu, want[name][2], f"{name}.nu")
-    assert set(metrics) == set(want_metrics) == set(learner.metric_names)
-    for name, value in want_metrics.items():
-        np.testing.assert_allclose(np.asarray(metrics[name]), value, **TOL, err_msg=name)
-    # the comparison is not vacuous: in the critics and in the policies some gradients were clipped and
-    # some not, and the targets moved
-    for kind, clip in (("critic", cfg.critic_clip), ("policy", cfg.policy_clip)):
-        norms = want_metrics[f"{kind}_grad_norm"]
-        assert np.any(norms > clip) and np.any(norms < clip), (kind, norms)
+    assert_matches_the_loop(got, metrics, want, want_metrics, learner, cfg)
     assert np.max(np.abs(np.asarray(got.target_policy_params["fc2"]["kernel"])
                          - np.asarray(learner_of(state).target_policy_params["fc2"]["kernel"]))) > 1e-2

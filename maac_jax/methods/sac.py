@@ -24,7 +24,7 @@ import optax
 from envs_jax.protocol import action_sizes, is_continuous
 from maac_jax.buffer import Batch
 from maac_jax.config import MethodConfig, require
-from maac_jax.continuous import GaussianPolicies, TanhGaussian
+from maac_jax.continuous import TanhGaussian, gaussian_policies
 from maac_jax.methods.base import EVERYTHING, ActorCriticState, Learner
 from maac_jax.networks import ActionMasks, Policies, action_masks, logit_square_mean
 from maac_jax.optim import (global_norm, per_agent_clip, per_agent_norm, soft_update, torch_adam,
@@ -297,7 +297,7 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
     if continuous:
         masks = NO_MASKS
         dist = TanhGaussian(env.action_dims)
-        policy = GaussianPolicies(obs_dims=tuple(env.obs_dims), action_dims=tuple(env.action_dims),
+        policy = gaussian_policies(obs_dims=tuple(env.obs_dims), action_dims=tuple(env.action_dims),
                                   hidden_dim=m.pol_hidden_dim)
         critic_loss, policy_loss = make_continuous_losses(
             policy, dist, critic, loss_config(m), m.baseline_samples, regulariser=critic_parts.regulariser,
