@@ -146,6 +146,19 @@ def new_run_dir(out_dir: str, env: str, method: str = "maac") -> Path:
     return path
 
 
+def _saved_if_same(checkpointer, config: TrainConfig) -> dict:
+    """The checkpoint's saved config dict when it reads as ``config`` (a checkpoint written before a
+    config field existed lacks it, and its default is what the run had), else ``config.to_dict()``, so
+    that the checkpoint's comparison names the real differences."""
+    try:
+        saved = checkpointer.read_meta()[1].get("config")
+        if isinstance(saved, dict) and config_from_dict(saved) == config:
+            return saved
+    except Exception:  # noqa: BLE001 - the checkpoint's own check reports what is wrong
+        pass
+    return config.to_dict()
+
+
 def validate_run(config: TrainConfig, options: RunOptions, sweep: Sweep | None = None) -> None:
     """Builds the trainer (cached) so that configuration problems raise ``ValueError`` before anything is written."""
     if options.n_episodes < config.n_rollouts:
@@ -246,7 +259,7 @@ class Run:
             raise CheckpointError(f"no checkpoint found in {run.checkpointer.directory}")
         # Shapes only: nothing of the size of the buffer is allocated before the restore.
         like = jax.eval_shape(jax.vmap(run.trainer.init), *run.member_inputs())
-        expect = dict(config=config.to_dict(), n_seeds=options.n_seeds)
+        expect = dict(config=_saved_if_same(run.checkpointer, config), n_seeds=options.n_seeds)
         if run.sweep is not None:
             expect["sweep"] = run.sweep.to_dict()
         state, meta = run.checkpointer.restore(

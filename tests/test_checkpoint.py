@@ -236,10 +236,11 @@ def test_run_length_is_a_host_option_outside_the_compiled_program(uninterrupted)
 
 def test_a_checkpoint_from_before_a_none_field_was_added_still_restores(tmp_path, uninterrupted):
     """``TrainState.noise`` and ``ActorCriticState.temperature`` were added (``None`` unless used) after
-    runs had been checkpointed without them: such a checkpoint (written here from look-alike classes
-    without the two fields, as the older code wrote it) restores into today's classes, the missing
-    fields ``None``, every array equal, and the run resumes from it; a checkpoint lacking a field that
-    is not ``None`` stays an error."""
+    runs had been checkpointed without them, and config fields with them: such a checkpoint (written
+    here from look-alike classes without the two fields, its saved config without the new fields, as
+    the older code wrote it) restores into today's classes, the missing fields ``None``, every array
+    equal, and the run resumes from it; a checkpoint lacking a field that is not ``None`` stays an
+    error."""
     from flax import struct
 
     @struct.dataclass
@@ -274,7 +275,10 @@ def test_a_checkpoint_from_before_a_none_field_was_added_still_restores(tmp_path
     _, meta = checkpoints.read_meta()
     shutil.rmtree(run_dir / "checkpoints")
     checkpoints = Checkpointer(run_dir / "checkpoints")
-    checkpoints.save(9, older, {k: v for k, v in meta.items() if k not in ("format_version", "has_buffer")})
+    older_meta = json.loads(json.dumps({k: v for k, v in meta.items() if k not in ("format_version", "has_buffer")}))
+    for field in ("baseline_samples", "auto_entropy", "alpha_lr"):  # config fields added with these classes' fields
+        del older_meta["config"]["method"][field]
+    checkpoints.save(9, older, older_meta)
     checkpoints.close()
     saved_tree = json.loads((run_dir / "checkpoints" / "9" / "state" / "_METADATA").read_text())["tree_metadata"]
     assert not any("noise" in k or "temperature" in k for k in saved_tree)  # really the older layout
