@@ -183,12 +183,11 @@ class Checkpointer:
                 except Exception:  # noqa: BLE001 - the first error says what is wrong
                     raise error from None
         _check_shapes(path, like.replace(buffer=None), state)
-        if not load_buffer:
-            buffer = fresh_buffer() if fresh_buffer is not None else like.buffer
         if load_buffer:
             _check_shapes(path, like.buffer, buffer)
+        else:
+            buffer = fresh_buffer() if fresh_buffer is not None else like.buffer
         return state.replace(buffer=buffer), meta
-
 
     def _restore_older(self, step: int, like):
         """``like``'s state from a checkpoint written before some of its fields existed, or ``None``.
@@ -201,8 +200,8 @@ class Checkpointer:
         """
         try:
             raw = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore())).state
-            filled = _fill_missing_nones(raw, flax.serialization.to_state_dict(like))
-            if filled is None:
+            filled = _filled(raw, flax.serialization.to_state_dict(like))
+            if filled is _MISMATCH:
                 return None
             return flax.serialization.from_state_dict(like, filled)
         except Exception:  # noqa: BLE001 - the caller reports the original error
@@ -212,14 +211,9 @@ class Checkpointer:
 _MISMATCH = object()
 
 
-def _fill_missing_nones(saved, want):
-    """``saved`` (nested dicts) with the keys of ``want`` that it lacks and ``want`` holds as ``None``
-    added as ``None``; ``None`` if they differ in any other way (a key, a leaf missing or ``None``)."""
-    out = _filled(saved, want)
-    return None if out is _MISMATCH else out
-
-
 def _filled(saved, want):
+    """``saved`` (nested dicts) with the keys of ``want`` that it lacks and ``want`` holds as ``None``
+    added as ``None``; :data:`_MISMATCH` if they differ in any other way (a key, a leaf missing or ``None``)."""
     if not isinstance(want, dict):
         return _MISMATCH if (saved is None) != (want is None) else saved
     if isinstance(saved, (list, tuple)):  # orbax gives back tuples (optax states) as lists, flax as '0', '1', ...
