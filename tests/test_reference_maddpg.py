@@ -25,12 +25,30 @@ sampled, with the standardised rewards our buffer computed; they are checked
 against the whole-buffer mean / population std of the code's
 ``ReplayBuffer.sample(norm_rews=True)``) and ``update(sample, a_i)``, then
 ``update_all_targets()``; its ``sample_gumbel`` is replaced by a queue of our
-Gumbel draws.  Three iterations (the four tests take about 6 minutes on 2
-CPU cores); compared: every agent's critic loss, critic and policy
-gradient norms (before clipping, recorded by wrapping ``clip_grad_norm``),
-policy loss, and afterwards every weight (policies,
-critics, their targets, batch-norm affine parameters included) and the
-running batch-norm statistics of the policies and target policies.
+Gumbel draws.  Three iterations (the four discrete tests take about 6
+minutes on 2 CPU cores, the four continuous ones under 2); compared: every
+agent's critic loss, critic and policy gradient norms (before clipping,
+recorded by wrapping ``clip_grad_norm``), policy loss, and afterwards every
+weight (policies, critics, their targets, batch-norm affine parameters
+included) and the running batch-norm statistics of the policies and target
+policies.
+
+Continuous mode (the code's default, ``discrete_action=False``): the same
+comparison on continuous Cooperative Navigation (3 agents, observations of
+18, force vectors of 2; ``maddpg-pytorch`` has no unequal action sizes, and
+our MADDPG refuses them), the buffer filled by uniform actions in ``[-1, 1]``
+(the initial ``tanh`` policies' outputs are within ``+-0.1``), the reference
+built with ``discrete_action=False`` (``tanh`` policies, target actions the
+target policies' outputs, the pathwise gradient through the policy's own
+output, the regulariser on the action) and fed the stored action vectors; it
+draws nothing (its ``sample_gumbel`` is still replaced, by an empty queue, so
+a draw would fail).  Measured: float64 metrics <= 1.1e-14 relative, weights
+<= 4.1e-13; float32 within the tolerances below (policy losses 2.2e-3
+relative, weights <= 1.9e-2 for ddpg, <= 2.9e-4 for maddpg).  A 1.5x
+regulariser in either of our two policy-loss paths fails the float64 check
+at iteration 0 (8.5e-5 relative).  Exploration (OU noise and its annealing)
+is not part of an update: ``test_continuous_policies.py`` holds it against a
+transcription of the code's ``OUNoise``.
 
 Two runs of that comparison, and why:
 
@@ -94,7 +112,8 @@ pytestmark = pytest.mark.reference
 N_FILL = 100  # environment steps of 12 rollouts: 1,200 transitions >= batch 1024
 N_IT = 3
 LR = 0.01
-U = 5
+U = 5  # Rover-Tower's discrete actions
+U_CONTINUOUS = 2  # continuous Cooperative Navigation's force vector
 _PACKAGES = ("utils", "algorithms")
 QUANTITIES = ("critic_loss", "critic_grad_norm", "policy_loss", "policy_grad_norm")
 GROUPS = ("policy", "critic", "target_policy", "target_critic", "policy_stats", "target_policy_stats")
@@ -156,16 +175,26 @@ def _to64(tree):
     return jax.tree.map(lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
 
-def _ours(method, x64):
+def _uniform_actions(learner, obs, key, explore):
+    """Continuous fill: actions uniform in ``[-1, 1]`` (the initial tanh policies' own outputs are within
+    ``+-0.1``, which would leave the critics' action inputs nearly constant)."""
+    return jax.random.uniform(key, obs.shape[:-1] + (U_CONTINUOUS,), minval=-1.0, maxval=1.0)
+
+
+def _ours(method, x64, continuous=False):
     """Our trainer after filling the buffer, and N_IT update iterations with their inputs.
 
     With ``x64`` (in a process of its own: it turns ``jax_enable_x64`` on) the state is cast to float64 after the fill, so the
-    updates run in float64 on the same (float32-valued) buffer contents."""
-    cfg = default_config("rover_tower", method=method, pol_hidden_dim=64, critic_hidden_dim=64, buffer_size=12_000)
+    updates run in float64 on the same (float32-valued) buffer contents.  ``continuous``: continuous Cooperative
+    Navigation (3 agents, observations of 18, force vectors of 2), the buffer filled with uniform actions."""
+    env_name, kw = ("coop_nav", dict(env_kwargs={"continuous": True})) if continuous else ("rover_tower", {})
+    cfg = default_config(env_name, method=method, pol_hidden_dim=64, critic_hidden_dim=64, buffer_size=12_000, **kw)
     tr = make_train(cfg, check_memory=False)
     env = tr.env
     n = env.n_agents
-    state = filled_by_initial_policies(tr, N_FILL)
+    u = U_CONTINUOUS if continuous else U
+    assert (tuple(env.action_dims) == (u,) * n) if continuous else (max(env.n_actions) == u)
+    state = filled_by_initial_policies(tr, N_FILL, act=_uniform_actions if continuous else None)
     if x64:  # only in the float64 run's own process (the trainer was built, and the buffer filled, in float32)
         jax.config.update("jax_enable_x64", True)
         state = _to64(state)
@@ -183,7 +212,7 @@ def _ours(method, x64):
                 batch=jax.device_get(tr.buffer.sample(state.buffer, k_sample, k, cfg.batch_size, True)),
                 raw_reward=np.asarray(tr.buffer.sample(state.buffer, k_sample, k, cfg.batch_size, False).reward,
                                       np.float64),
-                gumbel=np.asarray(gumbel_noise(k_gumbel, (cfg.batch_size, U)))))
+                gumbel=None if continuous else np.asarray(gumbel_noise(k_gumbel, (cfg.batch_size, u)))))
         state, metrics = update(state, key)
         its.append(dict(agents=agents, metrics=jax.device_get(metrics)))
     final = jax.device_get(state)
@@ -191,10 +220,10 @@ def _ours(method, x64):
     fl = final.learner
     for leaf in jax.tree.leaves((fl.policy_params, fl.critic_params, fl.policy_stats, its[-1]["metrics"])):
         assert leaf.dtype == want, leaf.dtype
-    return dict(cfg=cfg, dims=list(env.obs_dims), init=init, final=final, raw=raw, its=its)
+    return dict(cfg=cfg, dims=list(env.obs_dims), u=u, init=init, final=final, raw=raw, its=its)
 
 
-def _correspondence(model, dims, centralised):
+def _correspondence(model, dims, centralised, u):
     """Every reference tensor with its place in our flat weights: entries ``(name, agent, rows, tensor)``,
     ``ours[name][agent][rows]`` is ``tensor.T`` for a weight matrix, ``tensor`` otherwise."""
     width = max(dims)
@@ -202,7 +231,7 @@ def _correspondence(model, dims, centralised):
     out = []
     for a, ag in enumerate(model.agents):
         own = slice(dims[a])
-        critic_rows = every if centralised else np.r_[0:dims[a], width:width + U]
+        critic_rows = every if centralised else np.r_[0:dims[a], width:width + u]
         for prefix, net, rows in (("policy", ag.policy, own), ("target_policy", ag.target_policy, own),
                                   ("critic", ag.critic, critic_rows), ("target_critic", ag.target_critic, critic_rows)):
             out.append((f"{prefix}/input_norm/scale", a, rows, net.in_fn.weight))
@@ -231,20 +260,20 @@ def _our_weights(st):
     return out
 
 
-def _load(torch, model, st, dims, centralised):
+def _load(torch, model, st, dims, centralised, u):
     ours = _our_weights(st)
     with torch.no_grad():
-        for name, a, rows, tensor in _correspondence(model, dims, centralised):
+        for name, a, rows, tensor in _correspondence(model, dims, centralised, u):
             x = ours[name][a][rows]
             tensor.copy_(torch.from_numpy(np.array(x.T if tensor.ndim == 2 else x)))  # copy_ casts
 
 
-def _reference_weights(model, dims, centralised, like):
+def _reference_weights(model, dims, centralised, u, like):
     """The reference's weights in our layout; padded entries (no counterpart) are zero, except the
     batch norms' padded scales and statistics, taken from ``like``."""
     keep = ("stats/", "input_norm/scale")
     out = {k: (v.copy() if any(s in k for s in keep) else np.zeros_like(v)) for k, v in like.items()}
-    for name, a, rows, tensor in _correspondence(model, dims, centralised):
+    for name, a, rows, tensor in _correspondence(model, dims, centralised, u):
         x = tensor.detach().numpy()
         out[name][a][rows] = x.T if tensor.ndim == 2 else x
     return out
@@ -262,7 +291,7 @@ class _Log:
         self.v.setdefault(tag, []).append(float(value))
 
 
-def _run(method, reference, x64):
+def _run(method, reference, x64, continuous=False):
     """Both codes' N_IT update iterations on the same inputs: a JSON-able summary.
 
     ``its``: per iteration and quantity, ``ours`` and ``ref`` (``[A]``, the critic loss summed over
@@ -272,21 +301,21 @@ def _run(method, reference, x64):
     rewards and the code's rule."""
     torch, alg, misc = reference
     dtype = torch.float64 if x64 else torch.float32
-    ours = _ours(method, x64)
+    ours = _ours(method, x64, continuous)
     centralised = method == "maddpg"
-    dims = ours["dims"]
+    dims, u = ours["dims"], ours["u"]
     n = len(dims)
-    n_critic = [sum(dims) + n * U if centralised else d + U for d in dims]
+    n_critic = [sum(dims) + n * u if centralised else d + u for d in dims]
     # the code's defaults, written out (a wrong default of ours fails here too)
-    model = alg.MADDPG([{"num_in_pol": d, "num_out_pol": U, "num_in_critic": c} for d, c in zip(dims, n_critic)],
+    model = alg.MADDPG([{"num_in_pol": d, "num_out_pol": u, "num_in_critic": c} for d, c in zip(dims, n_critic)],
                        ["MADDPG" if centralised else "DDPG"] * n, gamma=0.95, tau=0.01, lr=LR, hidden_dim=64,
-                       discrete_action=True)
+                       discrete_action=not continuous)
     for ag in model.agents:  # before the optimisers' first step, so they hold the same tensors
         for net in (ag.policy, ag.critic, ag.target_policy, ag.target_critic):
             net.to(dtype)
-    _load(torch, model, ours["init"], dims, centralised)
+    _load(torch, model, ours["init"], dims, centralised, u)
     start_ours = _our_weights(ours["init"])
-    start_ref = _reference_weights(model, dims, centralised, like=start_ours)
+    start_ref = _reference_weights(model, dims, centralised, u, like=start_ours)
     for name in start_ours:
         np.testing.assert_array_equal(start_ref[name], start_ours[name], err_msg=name)
 
@@ -317,7 +346,7 @@ def _run(method, reference, x64):
         raw = ours["raw"]
         mean, std = raw.mean(axis=0), raw.std(axis=0)  # ReplayBuffer.sample(norm_rews=True): whole buffer, ddof 0
         model.prep_training(device="cpu")
-        eye = np.eye(U)
+        eye = np.eye(u)
         for x in ours["its"]:
             norms.clear()
             for a_i, ag in enumerate(x["agents"]):
@@ -325,11 +354,11 @@ def _run(method, reference, x64):
                 rule = (ag["raw_reward"] - mean) / std
                 summary["reward"] = max(summary["reward"], float(np.max(np.abs(b.reward - rule))))
                 sample = ([t(b.obs[:, a, :dims[a]]) for a in range(n)],
-                          [t(eye[b.action[:, a]]) for a in range(n)],
+                          [t(b.action[:, a] if continuous else eye[b.action[:, a]]) for a in range(n)],
                           [t(b.reward[:, a]) for a in range(n)],
                           [t(b.next_obs[:, a, :dims[a]]) for a in range(n)],
                           [torch.zeros(len(b.reward), dtype=dtype) for _ in range(n)])
-                queue[:] = [ag["gumbel"]]
+                queue[:] = [] if continuous else [ag["gumbel"]]  # the continuous update draws nothing
                 model.update(sample, a_i, logger=log)
                 assert not queue
             model.update_all_targets()
@@ -347,7 +376,7 @@ def _run(method, reference, x64):
             torch.nn.utils.clip_grad_norm = saved[1]
 
     final_ours = _our_weights(ours["final"])
-    final_ref = _reference_weights(model, dims, centralised, like=final_ours)
+    final_ref = _reference_weights(model, dims, centralised, u, like=final_ours)
     summary["final"] = {g: 0.0 for g in GROUPS}
     n_total = n_off = 0
     moved = []
@@ -384,18 +413,23 @@ def _deviations(summary):
     return out
 
 
-@pytest.mark.parametrize("method", ["maddpg", "ddpg"])
-def test_float64_update_iterations_match_the_reference(method):
+CASES = [("maddpg", False), ("ddpg", False), ("maddpg", True), ("ddpg", True)]
+CASE_IDS = ["maddpg", "ddpg", "maddpg-continuous", "ddpg-continuous"]
+
+
+@pytest.mark.parametrize("method,continuous", CASES, ids=CASE_IDS)
+def test_float64_update_iterations_match_the_reference(method, continuous):
     """The tight check: both codes in float64 agree to float64 rounding after N_IT iterations."""
     path = _reference_dir()
     env = dict(os.environ, MADDPG_REFERENCE_DIR=path)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-    proc = subprocess.run([sys.executable, os.path.abspath(__file__), method], env=env, cwd=root,
+    args = [method] + (["continuous"] if continuous else [])
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), *args], env=env, cwd=root,
                           capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, f"float64 run failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    print(method, "float64: metrics, max relative deviation", _deviations(summary),
+    print(method, continuous, "float64: metrics, max relative deviation", _deviations(summary),
           "final values, max absolute difference", summary["final"])
     assert summary["reward"] < 1e-5, summary["reward"]
     _check_metrics(summary, {q: (TOL64["metric"], TOL64["metric"], 0.0) for q in QUANTITIES})
@@ -405,11 +439,11 @@ def test_float64_update_iterations_match_the_reference(method):
     assert summary["moved"] > 0.5  # the iterations did train: the agreement is not vacuous
 
 
-@pytest.mark.parametrize("method", ["maddpg", "ddpg"])
-def test_float32_update_iterations_stay_near_the_reference(method):
+@pytest.mark.parametrize("method,continuous", CASES, ids=CASE_IDS)
+def test_float32_update_iterations_stay_near_the_reference(method, continuous):
     """The smoke check of the float32 trainer (tolerances: the module docstring)."""
-    summary = _run(method, _import_reference(_reference_dir()), x64=False)
-    print(method, "float32: metrics, max relative deviation", _deviations(summary),
+    summary = _run(method, _import_reference(_reference_dir()), x64=False, continuous=continuous)
+    print(method, continuous, "float32: metrics, max relative deviation", _deviations(summary),
           "final values, max absolute difference", summary["final"], "fraction > 1e-5", summary["off"])
     assert summary["reward"] < 1e-5, summary["reward"]
     _check_metrics(summary, TOL32)
@@ -421,5 +455,6 @@ def test_float32_update_iterations_stay_near_the_reference(method):
     assert summary["moved"] > 0.5
 
 
-if __name__ == "__main__":  # the float64 run, in a process of its own: python tests/test_reference_maddpg.py METHOD
-    print(json.dumps(_run(sys.argv[1], _import_reference(os.environ["MADDPG_REFERENCE_DIR"]), x64=True)))
+if __name__ == "__main__":  # the float64 run, in a process of its own: test_reference_maddpg.py METHOD [continuous]
+    print(json.dumps(_run(sys.argv[1], _import_reference(os.environ["MADDPG_REFERENCE_DIR"]), x64=True,
+                          continuous=sys.argv[2:] == ["continuous"])))
