@@ -123,9 +123,13 @@ def ou_reset(shape, dtype=jnp.float32) -> jax.Array:
     return jnp.zeros(shape, dtype)
 
 
-def ou_step(x, key, theta: float = OU_THETA, sigma: float = OU_SIGMA, mu: float = 0.0) -> jax.Array:
-    """One OU step of every entry of ``x``: ``x + theta (mu - x) + sigma N(0, 1)``."""
-    return x + theta * (mu - x) + sigma * jax.random.normal(key, x.shape, x.dtype)
+def ou_step(x, key, theta: float = OU_THETA, sigma: float = OU_SIGMA, mu: float = 0.0,
+            shared: bool = False) -> jax.Array:
+    """One OU step of every entry of ``x [R, ...]``: ``x + theta (mu - x) + sigma N(0, 1)``; ``shared``: one
+    draw ``[...]`` for all ``R`` rows (one process per agent driving every rollout, as ``maddpg-pytorch``'s
+    ``main.py`` adds its agent's noise vector to every thread's action)."""
+    draw = jax.random.normal(key, x.shape[1:] if shared else x.shape, x.dtype)
+    return x + theta * (mu - x) + sigma * draw
 
 
 def noise_scale(episode, n_explore: int, init: float = 0.3, final: float = 0.0):

@@ -138,6 +138,24 @@ def test_ou_steps_match_the_reference_transcription():
     np.testing.assert_allclose(np.asarray(ours), loop_ou(50, 3, np.asarray(normals)), rtol=1e-5, atol=1e-6)
 
 
+def test_shared_ou_draws_drive_every_rollout_alike():
+    """``shared``: one draw per agent entry for all rollouts (maddpg-pytorch's one process per agent);
+    rows started equal stay equal, and each row follows the transcription of the code's ``OUNoise``."""
+    keys = jax.random.split(jax.random.PRNGKey(2), 30)
+    x = C.ou_reset((4, 3, 2))
+    normals = []
+    for k in keys:
+        normals.append(np.asarray(jax.random.normal(k, (3, 2))))
+        x = C.ou_step(x, k, shared=True)
+    x = np.asarray(x)
+    np.testing.assert_array_equal(x, np.broadcast_to(x[0], x.shape))
+    want = loop_ou(30, 6, np.asarray(normals).reshape(30, 6))[-1].reshape(3, 2)
+    np.testing.assert_allclose(x[0], want, rtol=1e-5, atol=1e-6)
+    # per rollout (the default): the rows part
+    y = np.asarray(C.ou_step(C.ou_reset((4, 3, 2)), keys[0]))
+    assert np.all(np.abs(y[0] - y[1]) > 0)
+
+
 def test_ou_stationary_variance():
     """``Var x = sigma^2 / (1 - (1 - theta)^2)`` once the process has forgotten its start."""
     def run(x, key):

@@ -47,6 +47,7 @@ def rows_of(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.extended  # ~20 s; the default suite keeps the one-diverging-seed MAAC test below
 def test_a_huge_learning_rate_stops_every_seed_at_its_last_finite_state(tmp_path, capsys):
     # The command, shrunk: every loss was NaN from the first update on and the
     # checkpointed weights were NaN.

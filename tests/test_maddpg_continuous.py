@@ -92,8 +92,16 @@ def test_tanh_head_init_and_acting():
     np.testing.assert_allclose(learner.noise.step(x, k, fresh),
                                C.ou_step(jnp.where(fresh[:, None, None], 0.0, x), k), rtol=1e-6)
     chex.assert_shape(learner.noise.init(12), (12, A, U))
+    # shared_noise: the rollouts' states take one draw (two restarted rollouts stay equal)
+    shared = get_method("maddpg").build(make_config("maddpg", n_rollouts=12, episode_length=25, shared_noise=True),
+                                        continuous_env())
+    got = np.asarray(shared.noise.step(x, k, fresh))
+    np.testing.assert_allclose(got, C.ou_step(jnp.where(fresh[:, None, None], 0.0, x), k, shared=True), rtol=1e-6)
+    np.testing.assert_array_equal(got[0], got[2])
+    assert np.all(got[0] != got[1])
 
 
+@pytest.mark.extended  # ~20 s (a trainer compile); acting and the OU step stay in the default suite
 def test_the_trainer_carries_the_noise_and_stores_the_actions_it_took():
     """No update in the batch (buffer below the batch size): the stored last action is the initial
     policy's output plus the carried OU state times the scale, clipped."""

@@ -59,6 +59,9 @@ class DDPGConfig(MethodConfig):
         actions: the OU noise's scale falls linearly from ``init`` to
         ``final`` over this many episodes (counted over all rollouts, the
         code's ``ep_i``), then stays at ``final``.
+      shared_noise: continuous actions: one OU process per agent whose draws
+        drive every rollout (``maddpg-pytorch``'s ``main.py``: its agent's noise
+        vector is added to all its threads' actions) instead of one per rollout.
     """
 
     name = "ddpg"
@@ -77,6 +80,7 @@ class DDPGConfig(MethodConfig):
     n_exploration_episodes: int = 25000
     init_noise_scale: float = 0.3
     final_noise_scale: float = 0.0
+    shared_noise: bool = False
     continuous_actions = True
 
     def validate(self) -> None:
@@ -629,7 +633,8 @@ def make_learner(config, env, centralised: bool):
     noise = None
     if continuous:
         noise = Exploration(init=lambda r: ou_reset((r, n_agents, n_actions)),
-                            step=lambda x, key, fresh: ou_step(jnp.where(fresh[:, None, None], 0.0, x), key))
+                            step=lambda x, key, fresh: ou_step(jnp.where(fresh[:, None, None], 0.0, x), key,
+                                                               shared=m.shared_noise))
     return Learner(init=init, act=act, update_iteration=update_iteration, metric_names=names,
                    networks=dict(policy=nets.policy, critic=nets.critic),
                    optimizers=dict(critic=critic_tx, policy=policy_tx),
