@@ -305,17 +305,15 @@ def window_stats(curves: dict[int, dict[int, float]], lo: int, hi: int):
 
 
 def read_ours(path: Path, method: str) -> dict[int, dict[int, float]]:
-    curves: dict[int, dict[int, float]] = {}
-    with open(path) as f:
-        reader = csv.DictReader(f)
-        if reader.fieldnames != ["method", "seed", "episode", "reward"]:
-            raise SystemExit(f"{path}: unexpected header {reader.fieldnames}")
-        for row in reader:
-            if row["method"] == method:
-                curves.setdefault(int(row["seed"]), {})[int(row["episode"])] = float(row["reward"])
-    if not curves:
+    """``method``'s curves in an ``experiments.compare`` ``curves.csv``: ``{seed: {episode: reward}}``."""
+    try:
+        curves = Curves.read(path)
+    except ValueError as e:  # wrong columns or no rows
+        raise SystemExit(str(e)) from None
+    if method not in curves.labels:
         raise SystemExit(f"{path}: no rows of method {method!r}")
-    return curves
+    episodes, seeds, rewards = curves.matrix(method)
+    return {s: dict(zip(episodes.tolist(), r.tolist())) for s, r in zip(seeds, rewards)}
 
 
 def _our_settings(ours_path: Path, method: str, ref_config: dict) -> list[str]:
