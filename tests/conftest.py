@@ -13,22 +13,20 @@ Compiling dominates the run time of these tests, so:
 - results are turned into numpy before indexing (indexing a jax array
   eagerly compiles a slicing operation for every distinct index).
 
-The suite compiles with XLA's CPU backend at optimisation level 0
-(``--xla_backend_optimization_level=0``, added to ``XLA_FLAGS`` here, before
-JAX starts, and so inherited by the pytest-xdist workers and the tests'
-subprocesses): these tiny programs spend far more time compiling than
-running, and level 0 compiles them about 40 % faster (the method tests: 187 s -> 119 s).  Every test compares
-programs built with the same flags, or with a tolerance; the results differ
-from the optimised build's only by float rounding.  An ``XLA_FLAGS`` that
-already sets the level is left alone (``XLA_FLAGS=--xla_backend_optimization_level=3
-python -m pytest`` runs the suite on the optimised build).
+The suite compiles with the XLA flags of ``tests/xla_flags.py`` (LLVM
+optimisation level 0, the older CPU fusion emitters), added to ``XLA_FLAGS``
+here, before JAX starts, and so inherited by the pytest-xdist workers and the
+tests' subprocesses: these tiny programs spend far more time compiling than
+running.  That module says what each flag saves and how to run the suite on
+the optimised build.
 """
 from __future__ import annotations
 
 import os
 
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+from xla_flags import use_suite_flags
+
+use_suite_flags()
 
 import functools
 

@@ -1,7 +1,7 @@
 """Tiny pinned runs of every method: the numbers the redesign of issue 18 must not change.
 
 ``python tests/pinned_runs.py`` (from the project root, in the suite's XLA
-flags: level 0) records, for every registered method, a tiny Rover-Tower run
+flags, ``tests/xla_flags.py``) records, for every registered method, a tiny Rover-Tower run
 of 2 seeds x 4 episode batches through the host loop (``Run``, one-batch
 chunks), into ``tests/data/pinned/<method>.csv`` (``metrics.csv`` without
 the wall-clock column) and ``tests/data/pinned/checksums.json`` (a digest of
@@ -18,12 +18,13 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import os
 import sys
 from pathlib import Path
 
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from xla_flags import use_suite_flags  # noqa: E402
+
+use_suite_flags()
 
 import jax
 import numpy as np

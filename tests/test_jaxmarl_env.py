@@ -94,16 +94,22 @@ def _rollout(env: JaxMARLEnv, seed: int = 0):
     return jax.tree.map(np.asarray, first), {k: np.asarray(v) for k, v in outs.items()}
 
 
+# The project's parity bar.  Ours and JaxMARL's steps are separate fusions of one program; under the suite's
+# XLA flags (tests/xla_flags.py: the older CPU fusion emitters) their float32 rounding drifts apart by up to
+# 3e-6 over 100+ steps of MPE physics (measured on spread; within 1e-6 with the MLIR fusion emitters).
+PARITY_TOL = 1e-5
+
+
 def _check_parity(env: JaxMARLEnv, first, outs):
     np.testing.assert_array_equal(first[0], first[1], err_msg="reset observations")
     np.testing.assert_array_equal(outs["ours_avail"], outs["theirs_avail"], err_msg="available actions")
-    np.testing.assert_allclose(outs["obs"], outs["obs_r"], rtol=1e-6, atol=1e-6,
+    np.testing.assert_allclose(outs["obs"], outs["obs_r"], rtol=PARITY_TOL, atol=PARITY_TOL,
                                err_msg="observations (resets included)")
-    np.testing.assert_allclose(outs["reward"], outs["reward_r"], rtol=1e-6, atol=1e-6, err_msg="rewards")
+    np.testing.assert_allclose(outs["reward"], outs["reward_r"], rtol=PARITY_TOL, atol=PARITY_TOL, err_msg="rewards")
     np.testing.assert_array_equal(outs["ended"], outs["done_r"], err_msg="ends (terminal | time limit) "
                                                                           "vs JaxMARL's dones['__all__']")
-    assert outs["state_diff"].max() <= 1e-6, "the wrapped state is not JaxMARL's"
-    np.testing.assert_allclose(outs["next_obs"], outs["final_r"], rtol=1e-6, atol=1e-6,
+    assert outs["state_diff"].max() <= PARITY_TOL, "the wrapped state is not JaxMARL's"
+    np.testing.assert_allclose(outs["next_obs"], outs["final_r"], rtol=PARITY_TOL, atol=PARITY_TOL,
                                err_msg="info['next_obs'] vs JaxMARL's step_env observation")
     ended = outs["ended"]
     # At an end the next observation is the true final one, not the reset one (the test can tell them apart).
