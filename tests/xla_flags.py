@@ -8,8 +8,8 @@ The suite's programs are tiny and compile far longer than they run, so it builds
   measured when it was introduced);
 - ``--xla_cpu_use_fusion_emitters=false``: XLA's CPU backend emits its fusions with the older elemental
   emitters instead of the MLIR fusion emitters (measured 2026-12-18 on the 2-core box: XLA's backend
-  compile time in ``tests/test_methods.py`` 46.8 s -> 21.6 s, that file 72 s -> 44 s; the whole default
-  suite 7 min 23 s against about 11 min the day before).
+  compile time in ``tests/test_methods.py`` 46.8 s -> 21.6 s, that file 72 s -> 44 s; the default suite
+  on a fresh clone, 495 tests, 5 min 47 s against 11 min 23 s the day before under level 0 alone).
 
 Both change only how the arithmetic is rounded, not what is computed: every test compares programs built
 with the same flags, or with a tolerance.  The pinned runs (``tests/data/pinned``) are bit-for-bit records
