@@ -20,7 +20,9 @@
     ``rover_attention.csv``, ``rover_attention.png`` and ``partner.json``.
 
 Outputs go to ``RUN_DIR/attention/`` (``--out``).  ``--seeds`` picks seeds of
-the run (default: all).
+the run (default: all).  A hyper-parameter sweep's run (``--sweep``) is
+analysed one setting at a time: ``--setting K`` (required there) takes that
+setting's seeds, and the outputs go to ``RUN_DIR/attention/setting<K>/``.
 """
 from __future__ import annotations
 
@@ -40,11 +42,14 @@ import numpy as np
 import envs_jax
 
 from maac_jax.checkpoint import CheckpointError
+from maac_jax.runner import read_sweep
+from maac_jax.sweep import settings_of
 
 
 # -- (a) entropy over training ------------------------------------------------------------------
-def read_entropy(metrics_csv, seeds=None) -> tuple[np.ndarray, np.ndarray, list[int]]:
-    """``(episodes [T], entropy [S, T, H, A], seeds)`` from a run's ``metrics.csv``."""
+def read_entropy(metrics_csv, seeds=None, setting: int | None = None) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """``(episodes [T], entropy [S, T, H, A], seeds)`` from a run's ``metrics.csv``; in a sweep's run,
+    the rows of setting ``setting`` only (its ``setting`` column)."""
     with open(metrics_csv, newline="") as f:
         reader = csv.DictReader(f)
         columns = reader.fieldnames or []
@@ -54,27 +59,30 @@ def read_entropy(metrics_csv, seeds=None) -> tuple[np.ndarray, np.ndarray, list[
     if not found:
         raise ValueError(f"{metrics_csv} has no attention entropy: not a run of an attention method (maac)")
     heads, agents = max(h for h, _, _ in found) + 1, max(a for _, a, _ in found) + 1
+    if setting is not None and "setting" not in columns:
+        raise ValueError(f"{metrics_csv} has no setting column: not a sweep's run")
     by_seed: dict = {}
     for r in rows:
         s = int(r["seed"])
-        if seeds is not None and s not in seeds:
+        if (seeds is not None and s not in seeds) or (setting is not None and int(r["setting"]) != setting):
             continue
         values = np.full((heads, agents), np.nan)
         for h, a, c in found:
             values[h, a] = float(r[c]) if r[c] not in ("", None) else np.nan
         by_seed.setdefault(s, {})[int(r["episodes"])] = values
     if not by_seed:
-        raise ValueError(f"{metrics_csv} has no rows for seeds {seeds}")
+        raise ValueError(f"{metrics_csv} has no rows for seeds {seeds}" + (f" of setting {setting}" if setting is not None
+                                                                          else ""))
     episodes = sorted(set.intersection(*(set(v) for v in by_seed.values())))
     ent = np.stack([np.stack([v[e] for e in episodes]) for _, v in sorted(by_seed.items())])
     return np.array(episodes), ent, sorted(by_seed)
 
 
 def entropy_analysis(run_dir: Path, out: Path, env: str, n_agents: int, n_pairs: int | None, seeds=None,
-                     log=print):
+                     log=print, setting: int | None = None, label: str = ""):
     from experiments._analysis import plot_entropy
 
-    episodes, ent, used = read_entropy(run_dir / "metrics.csv", seeds)
+    episodes, ent, used = read_entropy(run_dir / "metrics.csv", seeds, setting)
     keep = ~np.all(np.isnan(ent), axis=(0, 2, 3))  # batches before the first update have no value
     episodes, ent = episodes[keep], ent[:, keep]
     with open(out / "entropy.csv", "w", newline="") as f:
@@ -92,7 +100,7 @@ def entropy_analysis(run_dir: Path, out: Path, env: str, n_agents: int, n_pairs:
         agents, names = list(range(n_agents)), [f"agent {i}" for i in range(n_agents)]
     max_entropy = math.log(n_agents - 1)
     fig = plot_entropy(episodes, mean, agents, names, max_entropy, out / "entropy.png",
-                       f"{env}: attention entropy per head over training (mean over {len(used)} seed(s)); "
+                       f"{env}{label}: attention entropy per head over training (mean over {len(used)} seed(s)); "
                        f"dashed: uniform log(N-1) = {max_entropy:.3f}")
     log(f"entropy: {out / 'entropy.png'} ({len(episodes)} batches, max entropy log({n_agents}-1) = {max_entropy:.3f})")
     return fig
@@ -174,17 +182,29 @@ def collect_episodes(trainer, learner_state, n_episodes: int, key):
     return run(learner_state, key)
 
 
+def chosen_members(run_seeds: list[int], n_settings: int, seeds=None, setting: int | None = None) -> list[int]:
+    """Indices into a run's members (``run_seeds``: each member's seed; a sweep's member ``i * S + j`` is
+    setting ``i``, seed ``j``) of the ``seeds`` (all if ``None``) of ``setting`` (a sweep's run: required)."""
+    per_setting = len(run_seeds) // n_settings
+    if n_settings > 1 and setting is None:
+        raise ValueError(f"the run is a sweep of {n_settings} settings: pick one with --setting")
+    first = 0 if setting is None else setting * per_setting
+    mine = range(first, first + per_setting)
+    chosen = [i for i in mine if seeds is None or run_seeds[i] in seeds]
+    if not chosen:
+        raise ValueError(f"the run has seeds {[run_seeds[i] for i in mine]}, none of {seeds}")
+    return chosen
+
+
 def rover_analysis(run_dir: Path, out: Path, n_episodes: int, seed: int, seeds=None, step=None, log=print,
-                   weights_fn=None):
+                   weights_fn=None, setting: int | None = None, label: str = ""):
     """(b) on the run's latest checkpoint; returns the :func:`rover_attention` result and the figure."""
     from experiments._analysis import plot_attention_matrices
     from experiments.evaluate import load_policies
 
     config, n_seeds, trainer, state, meta = load_policies(run_dir, step)
     run_seeds = list(meta.get("seeds", range(n_seeds)))
-    chosen = [i for i, s in enumerate(run_seeds) if seeds is None or s in seeds]
-    if not chosen:
-        raise ValueError(f"the run has seeds {run_seeds}, none of {seeds}")
+    chosen = chosen_members(run_seeds, settings_of(read_sweep(run_dir)), seeds, setting)
     weights_all, pairing_all = [], []
     weights_fn = weights_fn or critic_weights  # looked up at call time (tests substitute a hand-built critic)
     apply = jax.jit(lambda cp, o, a: weights_fn(trainer, cp, o, a))
@@ -215,13 +235,14 @@ def rover_analysis(run_dir: Path, out: Path, n_episodes: int, seed: int, seeds=N
                                 int(result["counts"][:, t].sum())])
     episodes = int(result["counts"].sum() // p)
     summary = dict(checkpoint_batches=meta["batches_done"], seeds=[run_seeds[i] for i in chosen],
+                   **({} if setting is None else dict(setting=setting, label=label.strip(" []"))),
                    episodes=episodes, pairs=p, chance=1.0 / p,
                    partner_fraction_per_head=[float(x) for x in result["partner_fraction"]],
                    partner_fraction_mean_over_heads=result["partner_fraction_mean_heads"])
     (out / "partner.json").write_text(json.dumps(summary, indent=2))
     stacked = np.concatenate([result["matrix"], result["all_rovers"][None]], axis=0)
     fig = plot_attention_matrices(stacked, out / "rover_attention.png",
-                                  f"rover attention on towers by paired tower ({episodes} greedy episodes, "
+                                  f"rover attention on towers by paired tower{label} ({episodes} greedy episodes, "
                                   f"checkpoint at episode {meta['batches_done'] * config.n_rollouts})",
                                   [f"rover {r}" for r in range(p)] + ["all rovers"])
     fr = ", ".join(f"head {h}: {x:.3f}" for h, x in enumerate(result["partner_fraction"]))
@@ -241,6 +262,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=None, help="output folder (default: RUN_DIR/attention)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--seed", type=int, default=12345, help="evaluation random seed")
+    p.add_argument("--setting", type=int, default=None,
+                   help="a sweep's run: the setting to analyse (its index, 0 first; required there)")
     args = p.parse_args(argv)
     import matplotlib
 
@@ -255,17 +278,28 @@ def main(argv=None) -> int:
             raise ValueError(f"{args.run_dir} is not a run folder (no config.json)")
         config = json.loads(cfg_path.read_text())["config"]
         env, kw = config["env"], config["env_kwargs"]
+        sweep, label = read_sweep(args.run_dir), ""
+        if sweep is None and args.setting is not None:
+            raise ValueError(f"--setting is for a sweep's run; {args.run_dir} has no sweep")
+        if sweep is not None:
+            if args.setting is None or not 0 <= args.setting < sweep.n_settings:
+                listed = "; ".join(f"{i}: {sweep.label(i)}" for i in range(sweep.n_settings))
+                raise ValueError(f"{args.run_dir} is a sweep of {sweep.n_settings} settings: pick one with "
+                                 f"--setting K ({listed})" + ("" if args.setting is None else
+                                                              f"; got --setting {args.setting}"))
+            label = f" [{sweep.label(args.setting)}]"
 
         n_agents = envs_jax.make(env, **kw).n_agents
-        out = args.out or args.run_dir / "attention"
+        out = args.out or args.run_dir / "attention" / ("" if sweep is None else f"setting{args.setting}")
         print(f"writing to {out}; estimated run time: under a minute (compiling the evaluation and critic "
               f"dominates; {args.n_episodes} episodes per seed)" if env == "rover_tower" else
               f"writing to {out}; estimated run time: seconds (reads metrics.csv)")
         out.mkdir(parents=True, exist_ok=True)
         plt.close(entropy_analysis(args.run_dir, out, env, n_agents, kw.get("n_pairs", 4) if env == "rover_tower"
-                                   else None, args.seeds))
+                                   else None, args.seeds, setting=args.setting, label=label))
         if env == "rover_tower":
-            _, fig = rover_analysis(args.run_dir, out, args.n_episodes, args.seed, args.seeds, args.step)
+            _, fig = rover_analysis(args.run_dir, out, args.n_episodes, args.seed, args.seeds, args.step,
+                                    setting=args.setting, label=label)
             plt.close(fig)
         else:
             print(f"(the rover-attention matrices are for rover_tower runs; this run is on {env})")

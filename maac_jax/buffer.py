@@ -400,7 +400,8 @@ def check_fits(nbytes: int, what: str = "replay buffer", advice: str | None = No
 
 
 def check_buffer_fits(buffer: ReplayBuffer, n_seeds: int = 1, free: int | None = None) -> None:
-    """:func:`check_fits` for ``n_seeds`` copies of ``buffer``, the message saying how far to lower what.
+    """:func:`check_fits` for ``n_seeds`` copies of ``buffer`` (a sweep's settings x seeds), the message
+    saying how far to lower what.
 
     It names the largest ``buffer_size`` that fits with these rollouts and
     seeds, and the bfloat16 option when the buffer stores float32.
@@ -413,7 +414,7 @@ def check_buffer_fits(buffer: ReplayBuffer, n_seeds: int = 1, free: int | None =
     r = buffer.n_rollouts
     if steps:
         advice = (f"lower buffer_size to at most {steps * r:,} ({steps} steps x {r} rollouts"
-                  + (f", for {n_seeds} seeds" if n_seeds > 1 else "") + ")")
+                  + (f", for {n_seeds} buffers" if n_seeds > 1 else "") + ")")
     else:
         advice = "even the smallest buffer does not fit: lower n_rollouts" + (" or the seeds" if n_seeds > 1 else "")
     advice += f"; {buffer.bytes_per_transition():,.0f} bytes per transition ({buffer.n_agents} agents x " \
@@ -424,5 +425,10 @@ def check_buffer_fits(buffer: ReplayBuffer, n_seeds: int = 1, free: int | None =
         half_steps = half.max_capacity_steps(FIT_FRACTION * free / n_seeds)
         advice += f", or use --buffer-dtype bfloat16 ({half.nbytes() * n_seeds / 2**30:.2f} GiB" \
                   + (", fits)" if fits else f"; with it at most {half_steps * r:,} transitions)")
-    check_fits(nbytes, f"replay buffer ({n_seeds} seed(s) x {buffer.capacity:,} transitions)", advice, free)
+    check_fits(nbytes, f"replay buffer ({copies(n_seeds)} x {buffer.capacity:,} transitions)", advice, free)
+
+
+def copies(n: int) -> str:
+    """How many replay buffers a run holds, in words: one per seed, and in a sweep one per setting and seed."""
+    return "1 buffer" if n == 1 else f"{n} buffers (one per seed, or per setting and seed in a sweep)"
 

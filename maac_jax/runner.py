@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from maac_jax.buffer import check_fits
+from maac_jax.buffer import check_fits, copies
 from maac_jax.checkpoint import Checkpointer, CheckpointError
 from maac_jax.config import TrainConfig
 from maac_jax.methods import config_from_dict
@@ -456,7 +456,7 @@ def _check_memory(buffer, n_seeds: int, donate: bool) -> None:
     """
     if not donate:
         check_fits(2 * buffer.nbytes() * n_seeds,
-                   f"replay buffer ({n_seeds} seed(s) x {buffer.capacity} transitions, twice: without donation "
+                   f"replay buffer ({copies(n_seeds)} x {buffer.capacity:,} transitions, twice: without donation "
                    "the host loop holds a chunk's input and output state)")
 
 

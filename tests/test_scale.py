@@ -191,7 +191,7 @@ def test_memory_check_names_the_largest_buffer_size_that_fits():
     with pytest.raises(ValueError) as err:
         check_buffer_fits(buf, 2, free=free)
     msg = str(err.value)
-    assert "lower buffer_size to at most" in msg and "--buffer-dtype bfloat16" in msg and "for 2 seeds" in msg
+    assert "lower buffer_size to at most" in msg and "--buffer-dtype bfloat16" in msg and "for 2 buffers" in msg
     limit = int(msg.split("at most ")[1].split(" ")[0].replace(",", ""))
     assert limit % 12 == 0
 

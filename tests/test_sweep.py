@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import compare, evaluate, rover_tower
+from experiments import attention, compare, evaluate, rover_tower
 from experiments.common import main as train_main
 from maac_jax import make_train
 from maac_jax.methods import METHODS, get_method
@@ -124,6 +124,18 @@ def test_each_setting_and_seed_equals_its_separate_run_and_the_sweep_resumes_exa
         assert evaluate.main([str(tmp_path / "part"), "--episodes", "2", "--no-gif"]) == 0
         report = json.loads((tmp_path / "part" / "eval" / "eval.json").read_text())["seeds"]
         assert list(report) == [f"{sweep.label(i)} seed {j}" for i in range(2) for j in range(2)]
+        # the attention analysis of one setting: its rows of metrics.csv, its members' policies
+        assert attention.main([str(tmp_path / "part"), "--setting", "1", "--n-episodes", "2"]) == 0
+        d = tmp_path / "part" / "attention" / "setting1"
+        with open(d / "entropy.csv", newline="") as f:
+            got = {(r["seed"], r["episode"]): float(r["entropy"]) for r in csv.DictReader(f)
+                   if (r["head"], r["agent"]) == ("1", "0")}
+        logged = {(r["seed"], r["episodes"]): float(r["attention_entropy_head1_agent0"]) for r in rows
+                  if r["setting"] == "1" and np.isfinite(float(r["attention_entropy_head1_agent0"]))}  # nan: no update yet
+        assert got == logged and len({k[0] for k in got}) == 2
+        partner = json.loads((d / "partner.json").read_text())
+        assert partner["setting"] == 1 and partner["label"] == sweep.label(1) and partner["seeds"] == [0, 1]
+        assert partner["episodes"] == 2 * 2  # seeds x episodes
 
 
 def rover_tower_command(argv):
@@ -198,8 +210,38 @@ def test_resume_keeps_the_saved_sweep_and_the_memory_check_counts_every_setting(
     monkeypatch.setattr(buffer, "available_memory_bytes", lambda: int(6 * one / buffer.FIT_FRACTION))
     Run.create(config, options(), tmp_path / "fits", sweep=Sweep(("q_lr",), ((1e-4,), (2e-4,), (3e-4,))))
     many = Sweep(("q_lr",), tuple((v,) for v in (1e-4, 2e-4, 3e-4, 4e-4)))
-    with pytest.raises(ValueError, match=r"replay buffer \(8 seed\(s\) x"):
+    with pytest.raises(ValueError, match=r"replay buffer \(8 buffers \(one per seed, or per setting and seed in a sweep\) x"):
         Run.create(config, options(), tmp_path / "many", sweep=many)
+
+
+def test_attention_takes_one_setting_of_a_sweep_and_refuses_a_missing_or_unknown_one(tmp_path, capsys):
+    assert attention.chosen_members([0, 1, 0, 1, 0, 1], 3, setting=1) == [2, 3]
+    assert attention.chosen_members([5, 6, 5, 6], 2, seeds=[6], setting=1) == [3]
+    assert attention.chosen_members([5, 6], 1, seeds=[5]) == [0]
+    with pytest.raises(ValueError, match="a sweep of 2 settings: pick one with --setting"):
+        attention.chosen_members([5, 6, 5, 6], 2)
+    with pytest.raises(ValueError, match=r"the run has seeds \[5, 6\], none of \[7\]"):
+        attention.chosen_members([5, 6, 5, 6], 2, seeds=[7], setting=0)
+    # the command's one-line errors, on run folders with nothing trained (config.json only)
+    config, sweep = tiny_config("maac"), sweep_of("maac")
+    Run.create(config, options(), tmp_path / "swept", sweep=sweep)
+    Run.create(config, options(), tmp_path / "plain")
+    for argv, words in [([str(tmp_path / "swept")], f"is a sweep of 2 settings: pick one with --setting K (0: "
+                                                    f"{sweep.label(0)}; 1: {sweep.label(1)})"),
+                        ([str(tmp_path / "swept"), "--setting", "2"], "; got --setting 2"),
+                        ([str(tmp_path / "plain"), "--setting", "0"], "--setting is for a sweep's run")]:
+        with pytest.raises(SystemExit) as e:
+            attention.main(argv)
+        err = capsys.readouterr().err.strip()
+        assert e.value.code == 2 and words in err and len(err.splitlines()) == 1, err
+    # entropy rows of one setting only (two settings sharing seeds 0 and 1, told apart by their values)
+    header = "seed,setting,tau,batch,episodes,attention_entropy_head0_agent0\n"
+    body = "".join(f"{j},{i},{0.1 * (i + 1)},0,3,{10 * i + j}\n" for i in range(2) for j in range(2))
+    (tmp_path / "metrics.csv").write_text(header + body)
+    episodes, ent, used = attention.read_entropy(tmp_path / "metrics.csv", setting=1)
+    assert list(episodes) == [3] and used == [0, 1] and ent[:, 0, 0, 0].tolist() == [10.0, 11.0]
+    with pytest.raises(ValueError, match="no rows for seeds \\[4\\] of setting 0"):
+        attention.read_entropy(tmp_path / "metrics.csv", seeds=[4], setting=0)
 
 
 def test_compare_trains_every_method_as_the_sweep_and_draws_a_curve_per_setting(tmp_path, capsys):
