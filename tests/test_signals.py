@@ -95,8 +95,7 @@ def uninterrupted(cache_dir, tmp_path_factory):
 @pytest.mark.parametrize("point, sig, expect_step", [
     ("compile", signal.SIGTERM, None),  # first in the file: lands in a real compilation
     ("chunk:3", signal.SIGINT, 3),      # chunk 3 running -> it ends, stop, checkpoint at 3
-    pytest.param("save:1", signal.SIGTERM, 2,  # the save at batch 2 writing -> it completes, stop
-                 marks=pytest.mark.extended),
+    ("save:1", signal.SIGTERM, 2),      # the save at batch 2 writing -> it completes, stop
 ])
 def test_signal_stops_with_a_complete_checkpoint_and_resumes_identically(
         point, sig, expect_step, cache_dir, tmp_path, request):

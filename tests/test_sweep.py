@@ -62,8 +62,7 @@ def members(state, first: int, n: int):
     return jax.tree.map(lambda x: np.asarray(x)[first:first + n], state.replace(hypers=None))
 
 
-# COMA's (the slowest, ~30 s of a loaded 2-core box) runs with ``-m extended``, keeping the default suite in budget.
-@pytest.mark.parametrize("method", [m if m != "coma" else pytest.param(m, marks=pytest.mark.extended) for m in SECOND])
+@pytest.mark.parametrize("method", list(SECOND))
 def test_each_setting_and_seed_equals_its_separate_run_and_the_sweep_resumes_exactly(method, tmp_path):
     config, sweep = tiny_config(method), sweep_of(method)
     whole = Run.create(config, options(), tmp_path / "whole", sweep=sweep)
