@@ -11,6 +11,11 @@ The suite's programs are tiny and compile far longer than they run, so it builds
   compile time in ``tests/test_methods.py`` 46.8 s -> 21.6 s, that file 72 s -> 44 s; the default suite
   on a fresh clone, 495 tests, 5 min 47 s against 11 min 23 s the day before under level 0 alone).
 
+They are for the tests only: training itself is not faster under the second (``benchmarks.train_throughput
+--method maac maddpg --env rover_tower --quick``, alternating in one sitting on a loaded box: MAAC 2.73 / 2.83
+s per episode batch with it against 2.39 / 2.55 without, MADDPG 8.26 / 8.54 against 7.38 / 7.87), so the
+project's commands keep XLA's defaults.
+
 Both change only how the arithmetic is rounded, not what is computed: every test compares programs built
 with the same flags, or with a tolerance.  The pinned runs (``tests/data/pinned``) are bit-for-bit records
 made under exactly these flags.  A flag already named in ``XLA_FLAGS`` is left as given
