@@ -80,6 +80,7 @@ def read_entropy(metrics_csv, seeds=None, setting: int | None = None) -> tuple[n
 
 def entropy_analysis(run_dir: Path, out: Path, env: str, n_agents: int, n_pairs: int | None, seeds=None,
                      log=print, setting: int | None = None, label: str = ""):
+    """(a); ``setting`` and ``label`` (its ``Sweep.label``, for the title): one setting of a sweep's run."""
     from experiments._analysis import plot_entropy
 
     episodes, ent, used = read_entropy(run_dir / "metrics.csv", seeds, setting)
@@ -100,7 +101,7 @@ def entropy_analysis(run_dir: Path, out: Path, env: str, n_agents: int, n_pairs:
         agents, names = list(range(n_agents)), [f"agent {i}" for i in range(n_agents)]
     max_entropy = math.log(n_agents - 1)
     fig = plot_entropy(episodes, mean, agents, names, max_entropy, out / "entropy.png",
-                       f"{env}{label}: attention entropy per head over training (mean over {len(used)} seed(s)); "
+                       f"{env}{_titled(label)}: attention entropy per head over training (mean over {len(used)} seed(s)); "
                        f"dashed: uniform log(N-1) = {max_entropy:.3f}")
     log(f"entropy: {out / 'entropy.png'} ({len(episodes)} batches, max entropy log({n_agents}-1) = {max_entropy:.3f})")
     return fig
@@ -182,6 +183,10 @@ def collect_episodes(trainer, learner_state, n_episodes: int, key):
     return run(learner_state, key)
 
 
+def _titled(label: str) -> str:
+    return f" [{label}]" if label else ""
+
+
 def chosen_members(run_seeds: list[int], n_settings: int, seeds=None, setting: int | None = None) -> list[int]:
     """Indices into a run's members (``run_seeds``: each member's seed; a sweep's member ``i * S + j`` is
     setting ``i``, seed ``j``) of the ``seeds`` (all if ``None``) of ``setting`` (a sweep's run: required)."""
@@ -198,7 +203,8 @@ def chosen_members(run_seeds: list[int], n_settings: int, seeds=None, setting: i
 
 def rover_analysis(run_dir: Path, out: Path, n_episodes: int, seed: int, seeds=None, step=None, log=print,
                    weights_fn=None, setting: int | None = None, label: str = ""):
-    """(b) on the run's latest checkpoint; returns the :func:`rover_attention` result and the figure."""
+    """(b) on the run's latest checkpoint; returns the :func:`rover_attention` result and the figure.
+    ``setting`` and ``label`` as for :func:`entropy_analysis`."""
     from experiments._analysis import plot_attention_matrices
     from experiments.evaluate import load_policies
 
@@ -235,14 +241,14 @@ def rover_analysis(run_dir: Path, out: Path, n_episodes: int, seed: int, seeds=N
                                 int(result["counts"][:, t].sum())])
     episodes = int(result["counts"].sum() // p)
     summary = dict(checkpoint_batches=meta["batches_done"], seeds=[run_seeds[i] for i in chosen],
-                   **({} if setting is None else dict(setting=setting, label=label.strip(" []"))),
+                   **({} if setting is None else dict(setting=setting, label=label)),
                    episodes=episodes, pairs=p, chance=1.0 / p,
                    partner_fraction_per_head=[float(x) for x in result["partner_fraction"]],
                    partner_fraction_mean_over_heads=result["partner_fraction_mean_heads"])
     (out / "partner.json").write_text(json.dumps(summary, indent=2))
     stacked = np.concatenate([result["matrix"], result["all_rovers"][None]], axis=0)
     fig = plot_attention_matrices(stacked, out / "rover_attention.png",
-                                  f"rover attention on towers by paired tower{label} ({episodes} greedy episodes, "
+                                  f"rover attention on towers by paired tower{_titled(label)} ({episodes} greedy episodes, "
                                   f"checkpoint at episode {meta['batches_done'] * config.n_rollouts})",
                                   [f"rover {r}" for r in range(p)] + ["all rovers"])
     fr = ", ".join(f"head {h}: {x:.3f}" for h, x in enumerate(result["partner_fraction"]))
@@ -287,7 +293,7 @@ def main(argv=None) -> int:
                 raise ValueError(f"{args.run_dir} is a sweep of {sweep.n_settings} settings: pick one with "
                                  f"--setting K ({listed})" + ("" if args.setting is None else
                                                               f"; got --setting {args.setting}"))
-            label = f" [{sweep.label(args.setting)}]"
+            label = sweep.label(args.setting)
 
         n_agents = envs_jax.make(env, **kw).n_agents
         out = args.out or args.run_dir / "attention" / ("" if sweep is None else f"setting{args.setting}")
