@@ -222,6 +222,16 @@ def curves_caption(n_seeds: int, window: int, rollouts: int | None, metric: str 
             f"line: mean over {n_seeds} seed(s), band: 95 % Student-t interval over seeds")
 
 
+LEGEND_INSIDE_MAX = 6  # more curves than this: the legend goes beside the axes
+_LINESTYLES = ("-", "--", ":", "-.")
+
+
+def curve_style(i: int) -> tuple[str, str]:
+    """``(colour, line style)`` of the ``i``-th curve: matplotlib's ten colours, then the same
+    colours dashed, dotted, dash-dotted, so up to 40 curves (a sweep's grid) look different."""
+    return f"C{i % 10}", _LINESTYLES[(i // 10) % len(_LINESTYLES)]
+
+
 def plot_curves(curves: Curves, out_png, title: str, window: int | None = None, rollouts: int | None = None,
                 ylabel: str = "mean episode reward", metric: str = METRIC):
     """``curves.png``: one line (mean over seeds) and one band (95 % t-interval) per method
@@ -230,14 +240,15 @@ def plot_curves(curves: Curves, out_png, title: str, window: int | None = None, 
     Returns the matplotlib figure (saved, not closed: the caller closes it).
     """
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7.5, 5), dpi=100)
+    many = len(curves.labels) > LEGEND_INSIDE_MAX
+    fig, ax = plt.subplots(figsize=(10.5 if many else 7.5, 5), dpi=100)
     n_seeds = set()
     for i, label in enumerate(curves.labels):
         episodes, seeds, rewards = curves.matrix(label)
         w = window or default_window(len(episodes))
         mean, half = t_interval(np.stack([smooth(r, w) for r in rewards]))
-        color = f"C{i % 10}"
-        ax.plot(episodes, mean, color=color, label=f"{label} ({len(seeds)} seeds)")
+        color, linestyle = curve_style(i)
+        ax.plot(episodes, mean, color=color, linestyle=linestyle, label=f"{label} ({len(seeds)} seeds)")
         ax.fill_between(episodes, mean - half, mean + half, color=color, alpha=0.2, linewidth=0)
         n_seeds.add(len(seeds))
     w = window or default_window(max(len(curves.matrix(lb)[0]) for lb in curves.labels))
@@ -245,7 +256,10 @@ def plot_curves(curves: Curves, out_png, title: str, window: int | None = None, 
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    if many:  # beside the axes, where it covers no curve
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
+    else:
+        ax.legend(loc="best", fontsize=8)
     caption = curves_caption(max(n_seeds), w, rollouts, metric)
 
     fig.text(0.01, 0.01, "\n".join(textwrap.wrap(caption, 120)), fontsize=7, va="bottom")

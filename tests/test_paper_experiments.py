@@ -252,6 +252,26 @@ def test_final_stats_hand_worked():
             an.final_stats(an.Curves.from_rows(rows), last_episodes=bad)
 
 
+@pytest.mark.parametrize("n", [2, 12])
+def test_a_sweeps_many_curves_each_look_different_and_the_legend_covers_none(n, tmp_path):
+    # A sweep's grid plots more curves than matplotlib has colours: each curve gets its own
+    # (colour, line style), and with more than LEGEND_INSIDE_MAX the legend sits beside the axes.
+    rows = [dict(method=f"m{i}", seed=s, episode=12 * (b + 1), reward=float(i + s + b))
+            for i in range(n) for s in (0, 1) for b in range(5)]
+    fig = an.plot_curves(an.Curves.from_rows(rows), tmp_path / "c.png", "t", rollouts=12)
+    ax = fig.axes[0]
+    lines = ax.get_lines()
+    assert len(lines) == n
+    assert len({(ln.get_color(), ln.get_linestyle()) for ln in lines}) == n
+    renderer = fig.canvas.get_renderer()
+    legend, axes_box = ax.get_legend().get_window_extent(renderer), ax.get_window_extent(renderer)
+    if n > an.LEGEND_INSIDE_MAX:
+        assert legend.x0 >= axes_box.x1 and legend.x1 <= fig.bbox.x1  # beside the axes, inside the figure
+    else:
+        assert axes_box.x0 <= legend.x0 and legend.x1 <= axes_box.x1
+    assert [an.curve_style(i) for i in (0, 9, 10, 21)] == [("C0", "-"), ("C9", "-"), ("C0", "--"), ("C1", ":")]
+
+
 def test_range_normalisation_hand_worked():
     # Random -10, best (MAAC) 10, other 0: normalised 1 and 0.5, MAAC 100 % better.
     assert an.range_normalise(10.0, -10.0, 10.0) == 1.0
