@@ -29,6 +29,7 @@ from xla_flags import use_suite_flags
 use_suite_flags()
 
 import functools
+import signal
 
 import jax
 import jax.numpy as jnp
@@ -118,6 +119,27 @@ class JitCache:
         if env not in self._cache:
             self._cache[env] = Compiled(env)
         return self._cache[env]
+
+
+@pytest.fixture
+def signals_as_at_a_terminal():
+    """Ctrl-C and SIGTERM with their usual handling in this process (and so in the processes it
+    starts) for the test's duration.
+
+    A suite started in the background (``nohup pytest &``, ``&`` in a script) inherits SIGINT
+    ignored, and :func:`maac_jax.stopping.stop_on_signals` keeps a signal the process was started to
+    ignore ignored (tested in test_experiments.py); the tests that send signals are about the other
+    case, so they restore it here.
+    """
+    usual = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
+    ignored = [s for s in usual if signal.getsignal(s) is signal.SIG_IGN]
+    for s in ignored:
+        signal.signal(s, usual[s])
+    try:
+        yield
+    finally:
+        for s in ignored:
+            signal.signal(s, signal.SIG_IGN)
 
 
 @pytest.fixture(scope="session")

@@ -205,7 +205,7 @@ def test_every_option_has_help_from_the_config_docstrings(capsys):
     assert "--attend-heads" not in out and "--batch-size" not in out  # MAAC's option; a shared one COMA ignores
 
 
-def test_sigterm_and_ctrl_c_only_request_a_stop():
+def test_sigterm_and_ctrl_c_only_request_a_stop(signals_as_at_a_terminal):
     # The handler never raises inside the block (so never inside XLA or orbax);
     # the runner polls the flag (tests/test_signals.py sends real signals to a
     # training process). A stop nobody acted on raises when the block ends.
@@ -229,3 +229,25 @@ def test_sigterm_and_ctrl_c_only_request_a_stop():
                     time.sleep(0.001)
                 assert stop_requested()
         assert {s: signal.getsignal(s) for s in before} == before
+
+
+def test_a_signal_the_process_was_started_to_ignore_stays_ignored(signals_as_at_a_terminal):
+    # `python -m experiments.ctc &` in a script starts with SIGINT ignored: a Ctrl-C meant for the
+    # shell must not stop the run, so the block leaves that disposition alone and no stop is requested.
+    import os
+    import signal
+    import time
+
+    from maac_jax.stopping import request_stop, stop_on_signals, stop_requested
+
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with stop_on_signals():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) is request_stop  # the other one is handled
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.2)
+            assert not stop_requested()
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)

@@ -32,6 +32,8 @@ ARGS = ["--n-agents", "2", "--n-rollouts", "2", "--n-episodes", str(2 * N_BATCHE
         "--pol-hidden-dim", "8", "--critic-hidden-dim", "8", "--attend-heads", "2",
         "--chunk", "1", "--checkpoint-every", "2", "--no-progress", "--no-plot", "--seeds", "2"]
 TIMEOUT = 300
+# Their processes must take SIGINT even when the suite was started with it ignored (conftest.py).
+pytestmark = pytest.mark.usefixtures("signals_as_at_a_terminal")
 
 
 @pytest.fixture(scope="module")
