@@ -270,6 +270,7 @@ def test_a_sweeps_many_curves_each_look_different_and_the_legend_covers_none(n, 
     else:
         assert axes_box.x0 <= legend.x0 and legend.x1 <= axes_box.x1
     assert [an.curve_style(i) for i in (0, 9, 10, 21)] == [("C0", "-"), ("C9", "-"), ("C0", "--"), ("C1", ":")]
+    an._pyplot().close(fig)
 
 
 def test_range_normalisation_hand_worked():
