@@ -29,6 +29,7 @@ from xla_flags import use_suite_flags
 use_suite_flags()
 
 import functools
+import json
 import signal
 
 import jax
@@ -62,6 +63,16 @@ def pytest_configure(config):
 LONGEST_FIRST = ("test_methods.py", "test_sweep.py", "test_signals.py", "test_env_protocol.py",
                  "test_experiments.py", "test_maddpg_update.py", "test_divergence.py", "test_methods_host.py",
                  "test_maddpg.py", "test_paper_experiments.py", "test_sharding.py", "test_pinned_runs.py")
+
+
+def pytest_terminal_summary(terminalreporter):
+    """One line: how the pinned runs were compared on this machine (bit for bit on the recording's, else to
+    the tolerance, and why), from ``tests/pinned_runs.py``."""
+    from pinned_runs import DATA, comparison
+
+    methods = json.loads((DATA / "machine.json").read_text())
+    for line in dict.fromkeys(comparison(m)[1] for m in methods):  # one line unless the records' machines differ
+        terminalreporter.write_line(line)
 
 
 def pytest_collection_modifyitems(session, config, items):

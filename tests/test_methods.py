@@ -18,7 +18,7 @@ from experiments.common import main as train_main
 from maac_jax import TrainConfig, config_from_dict, default_config, make_train, seed_keys
 from maac_jax.config import SHARED_FIELDS
 from maac_jax.methods import METHODS, get_method
-from pinned_runs import DATA as PINNED, ONE_OF_EACH_KIND, read_rows, state_digest
+from pinned_runs import ONE_OF_EACH_KIND, assert_matches_record, read_rows
 
 # Tiny sizes; each method keeps only the fields it uses (the others must stay at its defaults).
 TINY = dict(
@@ -218,15 +218,5 @@ def test_interrupted_and_resumed_host_loop_equals_the_uninterrupted_chunks(setup
     # The pinned record (tests/data/pinned, made by `python tests/pinned_runs.py` before the redesign of
     # issue 18): the same config, seeds and one-batch chunks through the host loop, uninterrupted.  Any
     # change to a method's maths, its initialisation streams or the trainer's schedule changes it.
-    # Recorded and compared at the suite's XLA flags (optimisation level 0, see conftest.py) on this kind
-    # of CPU; another CPU's XLA may round differently (then re-record on the old code there).
-    sums = json.loads((PINNED / "checksums.json").read_text())
-    method = config.method.name
-    assert method in sums, f"no pinned record for {method}: record it with `python tests/pinned_runs.py {method}`"
-    pinned_rows = read_rows(PINNED / f"{method}.csv")
-    got_rows = read_rows(tmp_path / "run" / "metrics.csv")
-    assert [list(r) for r in got_rows] == [list(r) for r in pinned_rows]  # same columns in the same order
-    assert got_rows == pinned_rows  # the CSV's text: every float exactly
-    digest, digests = state_digest(resumed.state)
-    assert digest == sums[method]["state"], \
-        f"{len(set(sums[method]['arrays']) - set(digests))} of {len(digests)} arrays differ from the pinned run"
+    # Compared bit for bit on the recording's machine, to the tolerance elsewhere (pinned_runs.comparison).
+    assert_matches_record(config.method.name, read_rows(tmp_path / "run" / "metrics.csv"), resumed.state)

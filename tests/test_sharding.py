@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from maac_jax.runner import RunOptions
-from pinned_runs import DATA, read_rows
+from pinned_runs import DATA, read_rows, row_differences
 
 SCRIPT = r"""
 import json, sys
@@ -128,19 +128,14 @@ def test_seeds_sharded_over_four_devices_equal_one_device_and_resume_exactly(tmp
         recorded = read_rows(DATA / f"{method}.csv")
         got = [r for r in out["rows"] if r["seed"] in {r["seed"] for r in recorded}]
         assert [(r["seed"], r["batch"]) for r in got] == [(r["seed"], r["batch"]) for r in recorded]
-        for g, w in zip(got, recorded):
-            assert list(g) == list(w)
-            np.testing.assert_allclose([float(v) for v in g.values()], [float(v) for v in w.values()],
-                                       rtol=1e-5, atol=1e-6, err_msg=f"seed {g['seed']} batch {g['batch']}: {list(g)}")
+        assert row_differences(got, recorded) == []  # to the pinned records' tolerance
     if method == "coma":  # the sweep's setting 0 (the defaults) is the pinned one-device run of seeds 0 and 1
         assert out["sweep_sharding"] == ["P('seeds',)", 4]
         recorded = read_rows(DATA / "coma.csv")
         got = [{k: v for k, v in r.items() if k not in ("setting", "td_lambda", "q_lr")}
                for r in out["sweep_rows"] if r["setting"] == "0"]
         assert [(r["seed"], r["batch"]) for r in got] == [(r["seed"], r["batch"]) for r in recorded]
-        for g, w in zip(got, recorded):
-            np.testing.assert_allclose([float(v) for v in g.values()], [float(v) for v in w.values()],
-                                       rtol=1e-5, atol=1e-6)
+        assert row_differences(got, recorded) == []
         assert "settings x seeds (3 x 1 = 3) must be a multiple of the devices" in out["sweep_error"]
     assert out["resumed_from"] == 2 and out["resume_equal"] and out["csv_equal"]
     assert "seeds (6) must be a multiple of the devices they are sharded over (4)" in out["error"]

@@ -22,7 +22,7 @@ from maac_jax import make_train
 from maac_jax.methods import METHODS, get_method
 from maac_jax.runner import Run, RunOptions
 from maac_jax.sweep import Sweep, from_axes, parse_axis, sweepable_fields
-from pinned_runs import DATA as PINNED, read_rows
+from pinned_runs import DATA as PINNED, float_differences, read_rows, row_differences
 from test_checkpoint import interrupt_after
 from test_methods import N_EPISODES, tiny_config
 
@@ -95,7 +95,7 @@ def test_each_setting_and_seed_equals_its_separate_run_and_the_sweep_resumes_exa
                       key=lambda r: (int(r["seed"]), int(r["batch"])))
 
     # setting 0, the defaults: the pinned separate run of seeds 0 and 1
-    assert_rows_close(of_setting(0), read_rows(PINNED / f"{method}.csv"), f"{method} setting 0 vs pinned")
+    assert row_differences(of_setting(0), read_rows(PINNED / f"{method}.csv")) == [], f"{method} setting 0 vs pinned"
     # setting 1: its own separate run, rows and every array of both seeds' states
     alone = Run.create(sweep.config_of(config, 1), options(checkpoint_every=0), tmp_path / "alone")
     alone.train()
@@ -259,8 +259,8 @@ def test_compare_trains_every_method_as_the_sweep_and_draws_a_curve_per_setting(
     pinned = read_rows(PINNED / "coma.csv")
     mine = sorted((r for r in curves if r["method"] == f"coma[{sweep.label(0)}]"),
                   key=lambda r: (int(r["seed"]), int(r["episode"])))
-    np.testing.assert_allclose([float(r["reward"]) for r in mine], [float(r["mean_episode_return"]) for r in pinned],
-                               rtol=1e-5, atol=1e-6)
+    assert float_differences([float(r["reward"]) for r in mine], [float(r["mean_episode_return"]) for r in pinned],
+                             "rewards") == []
     with pytest.raises(SystemExit) as e:
         compare.main(["--resume", str(folder), "--sweep", "q_lr=0.1,0.2"])
     assert e.value.code == 2 and "--sweep cannot change on --resume" in capsys.readouterr().err

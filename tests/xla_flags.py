@@ -17,12 +17,13 @@ s per episode batch with it against 2.39 / 2.55 without, MADDPG 8.26 / 8.54 agai
 project's commands keep XLA's defaults.
 
 Both change only how the arithmetic is rounded, not what is computed: every test compares programs built
-with the same flags, or with a tolerance.  The pinned runs (``tests/data/pinned``) are bit-for-bit records
-made under exactly these flags.  A flag already named in ``XLA_FLAGS`` is left as given
+with the same flags, or with a tolerance.  The pinned runs (``tests/data/pinned``) are recorded under
+exactly these flags; the flags are part of the identity that decides between their bit-for-bit and their
+tolerance comparison (``tests/pinned_runs.py``).  A flag already named in ``XLA_FLAGS`` is left as given
 (``XLA_FLAGS="--xla_backend_optimization_level=3 --xla_cpu_use_fusion_emitters=true" python -m pytest``
-runs the suite on the optimised build, where the pinned runs' bit-for-bit tests fail by design and
-everything else passes).  A jaxlib whose XLA no longer knows a flag stops at start-up with
-"Unknown flags in XLA_FLAGS" naming it: remove it here and re-record the pinned runs.
+runs the suite on the optimised build, where the pinned runs are compared to the tolerance).  A jaxlib whose
+XLA no longer knows a flag stops at start-up with "Unknown flags in XLA_FLAGS" naming it: remove it here and
+re-record the pinned runs.
 """
 from __future__ import annotations
 
