@@ -319,16 +319,26 @@ def _mujoco_major() -> int:
     return int(str(mujoco.__version__).split(".")[0])
 
 
-def test_mabrax_needs_mujoco_3_and_then_follows_the_protocol():
+MUJOCO_4 = pytest.mark.skipif("_mujoco_major() < 4", reason="mujoco 3 installed: MA-brax tasks are built, "
+                                                              "not refused (test_mabrax_follows_the_protocol runs)")
+MUJOCO_3 = pytest.mark.skipif("_mujoco_major() >= 4", reason="mujoco 4 installed: MA-brax tasks need mujoco 3 "
+                                                             "(pip install -e '.[mabrax]'); the refusal is tested")
+
+
+@MUJOCO_4
+def test_mabrax_is_refused_in_one_line_under_mujoco_4():
     """On mujoco 4 (what ``brax>=0.14.2`` installs by default) an MA-brax task is refused in one line
-    naming the pin; on mujoco 3 (``pip install -e '.[mabrax]'``) ``ant_4x2`` follows the protocol with
-    continuous actions, and one step is JaxMARL's ``step_env`` on the same key and the per-agent actions."""
-    if _mujoco_major() >= 4:
-        with pytest.raises(ValueError) as e:
-            envs_jax.make("jaxmarl:ant_4x2")
-        msg = str(e.value)
-        assert "\n" not in msg and "needs mujoco 3.x" in msg and "geom_solmix" in msg and "[mabrax]" in msg
-        return
+    naming the pin."""
+    with pytest.raises(ValueError) as e:
+        envs_jax.make("jaxmarl:ant_4x2")
+    msg = str(e.value)
+    assert "\n" not in msg and "needs mujoco 3.x" in msg and "geom_solmix" in msg and "[mabrax]" in msg
+
+
+@MUJOCO_3
+def test_mabrax_follows_the_protocol():
+    """On mujoco 3 (``pip install -e '.[mabrax]'``) ``ant_4x2`` follows the protocol with continuous actions,
+    and one step is JaxMARL's ``step_env`` on the same key and the per-agent actions."""
     env = envs_jax.make("jaxmarl:ant_4x2", max_steps=30)
     check_env(env)
     assert env.continuous_actions and env.action_dims == (2,) * 4 and env.obs_dims == (18,) * 4

@@ -8,10 +8,11 @@
   baseline as ``K`` separate critic evaluations), agents with different
   action sizes (2, 2, 3) so the padding is exercised; the draws are the same
   standard normals (reproduced from the keys as the losses split them).
-- The K-sample baseline is unbiased: on a critic quadratic in the own
-  action, the mean of many K-sample estimates matches the expectation under
-  the squashed Gaussian (Gauss-Hermite quadrature, exact to ~1e-12) within
-  5 standard errors, for K = 1 and K = 8, and its spread falls as 1/sqrt(K).
+- The policy loss's K-sample baseline is unbiased: on a critic quadratic in
+  the own action, the loss with it against the loss with the exact baseline
+  (the expectation under the squashed Gaussian, Gauss-Hermite quadrature,
+  exact to ~1e-12) differs by zero on average within 5 standard errors, for
+  K = 1 and K = 8, and the difference's spread falls as 1/sqrt(K).
 """
 from __future__ import annotations
 
@@ -149,35 +150,85 @@ def squashed_moments(loc, std, n=80):
     return float(np.sum(w * t)), float(np.sum(w * t * t))
 
 
+class _FixedPolicies:
+    """Every row's policy outputs are ``raw [A, 2U]`` (loc and raw scale per agent), whatever the observation."""
+
+    def __init__(self, raw):
+        self.raw = raw
+
+    def apply(self, variables, obs, train, mutable):
+        return jnp.broadcast_to(self.raw, obs.shape[:1] + self.raw.shape), {"batch_stats": {}}
+
+
+class _QuadraticCritic:
+    """``Q_i(a) = c0 + c1 a_i1 + c2 a_i2 + c3 a_i1^2 + c4 a_i2^2`` of agent ``i``'s own action; ``sample_q`` of the
+    own samples, or the constant ``baseline [A]`` broadcast over them where given."""
+
+    def __init__(self, c, baseline=None):
+        self.c, self.baseline = c, baseline
+
+    def q(self, a):
+        c = self.c
+        return c[0] + c[1] * a[..., 0] + c[2] * a[..., 1] + c[3] * a[..., 0] ** 2 + c[4] * a[..., 1] ** 2
+
+    def apply(self, variables, obs, actions, own_samples=None):
+        sample_q = self.q(own_samples) if self.baseline is None else \
+            jnp.broadcast_to(jnp.asarray(self.baseline), own_samples.shape[:-1])
+        return self.q(actions), sample_q, {}
+
+
 @pytest.mark.parametrize("k", [1, 8])
-def test_the_k_sample_baseline_is_unbiased_on_a_quadratic_critic(k):
-    """``Q(a) = c0 + c1 a1 + c2 a2 + c3 a1^2 + c4 a2^2``, independent coordinates: the closed form
-    is ``c0 + sum_d c_d E[a_d] + c_{d+2} E[a_d^2]``; the estimate is ``mean_k Q(a^k)`` with ``a^k``
-    drawn as the policy loss draws its own actions (``dist.sample`` of the broadcast parameters)."""
+def test_the_k_sample_baseline_of_the_policy_loss_is_unbiased_on_a_quadratic_critic(k):
+    """``make_continuous_losses``'s policy loss itself, on a critic quadratic in the own action (``Q_i(a) = c0 +
+    c1 a1 + c2 a2 + c3 a1^2 + c4 a2^2``) and fixed policy outputs, with no entropy term (temperature ~0) and no
+    regulariser: its per-agent value is ``mean_b log pi_i(a_b) (b_b - Q_i(a_b))``.  Against the same loss with
+    the exact baseline (the closed form ``c0 + sum_d c_d E[a_d] + c_{d+2} E[a_d^2]`` under the squashed Gaussian,
+    by quadrature) on the same key, so the same drawn actions: the difference is ``mean_b log pi_b (b_b -
+    exact)``, whose mean over keys is ``E[log pi] x`` the baseline's bias (the baseline's draws are independent
+    of the action's).  That bias is zero within 5 standard errors; the loss reads the baseline at all (a baseline
+    shifted by 1 moves the loss by exactly ``mean log pi = -entropy``); and the spread of the difference falls
+    as ``1 / sqrt(K)``."""
     dist = TanhGaussian((2, 2))
-    raw = jnp.asarray([[0.4, -1.1, 0.3, -0.8], [1.5, 0.2, -1.0, 0.5]])  # agents' (loc, raw scale)
+    # agents' (loc, raw scale): entropies far from zero, so that E[log pi] weighs a bias of the baseline
+    raw = jnp.asarray([[0.4, -1.1, -1.5, -2.0], [1.5, 0.2, -1.0, 0.5]])
     c = np.asarray([0.7, 2.0, -1.5, 3.0, 1.2])
-    n = 40_000
-
-    def estimates(kk, seed):
-        def estimate(key):
-            a = dist.sample(jnp.broadcast_to(raw, (kk,) + raw.shape), key).action  # [K, A, 2]
-            q = c[0] + c[1] * a[..., 0] + c[2] * a[..., 1] + c[3] * a[..., 0] ** 2 + c[4] * a[..., 1] ** 2
-            return jnp.mean(q, axis=0)  # [A]
-
-        return np.asarray(jax.jit(jax.vmap(estimate))(jax.random.split(jax.random.PRNGKey(seed), n)))
-
-    est = estimates(k, k)
     loc, std = (np.asarray(x) for x in dist.loc_std(raw))
+    exact = []
     for i in range(2):
         m1, s1 = squashed_moments(loc[i, 0], std[i, 0])
         m2, s2 = squashed_moments(loc[i, 1], std[i, 1])
-        exact = c[0] + c[1] * m1 + c[2] * m2 + c[3] * s1 + c[4] * s2
-        se = est[:, i].std() / np.sqrt(n)
-        assert abs(est[:, i].mean() - exact) < 5 * se, (i, est[:, i].mean(), exact, se)
-    if k == 8:  # the spread of one estimate falls as 1 / sqrt(K) (independent draws)
-        ratio = est.std(axis=0) / estimates(1, 99).std(axis=0)
-        np.testing.assert_allclose(ratio, 1 / np.sqrt(8), rtol=0.05)
+        exact.append(c[0] + c[1] * m1 + c[2] * m2 + c[3] * s1 + c[4] * s2)
+    exact = np.asarray(exact)
+    cfg = LossConfig(gamma=0.95, reward_scale=1e30, policy_reg=0.0)
+    obs = jnp.zeros((64, 2, 3))
+    n_keys = 1000
+
+    def losses(kk, baseline, seed):
+        _, policy_loss = make_continuous_losses(_FixedPolicies(raw), dist, _QuadraticCritic(c, baseline), cfg, kk)
+
+        def one(key):
+            _, (_, metrics) = policy_loss({}, {}, {}, obs, key)
+            return metrics["policy_loss"], metrics["entropy"]  # [A] each
+
+        return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed), n_keys))
+
+    sampled, entropy = (np.asarray(x, np.float64) for x in losses(k, None, k))
+    at_exact, entropy_again = (np.asarray(x, np.float64) for x in losses(k, exact, k))
+    shifted, _ = (np.asarray(x, np.float64) for x in losses(k, exact + 1.0, k))
+    np.testing.assert_array_equal(entropy, entropy_again)  # the same draws of the actions
+    np.testing.assert_allclose(shifted - at_exact, -entropy, rtol=1e-4, atol=1e-5)  # the loss reads the baseline
+    diff = sampled - at_exact  # [keys, A]: mean_b log pi_b (b_b - exact)
+    mean_log_pi = -entropy.mean(axis=0)
+    assert np.all(np.abs(mean_log_pi) > 0.5), mean_log_pi  # so a bias would show in the difference
+    for i in range(2):
+        se = diff[:, i].std() / np.sqrt(n_keys)
+        bias = diff[:, i].mean() / mean_log_pi[i]
+        assert abs(diff[:, i].mean()) < 5 * se, (i, bias, se)
+    if k == 8:  # the spread falls as 1 / sqrt(K) (independent draws of the baseline's actions)
+        one_sample, _ = (np.asarray(x, np.float64) for x in losses(1, None, 99))
+        at_exact_1, _ = (np.asarray(x, np.float64) for x in losses(1, exact, 99))
+        ratio = diff.std(axis=0) / (one_sample - at_exact_1).std(axis=0)
+        np.testing.assert_allclose(ratio, 1 / np.sqrt(8), rtol=0.1)
 
 
 def test_maddpg_sac_continuous_critic_reads_all_actions_and_its_samples_are_whole_calls():

@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from maac_jax import continuous as C
 from maac_jax.buffer import Batch
 from maac_jax.methods import get_method
 from maac_jax.train import make_train
@@ -85,19 +84,38 @@ def test_tanh_head_init_and_acting():
     assert np.any(np.abs(np.asarray(explored)) == 1.0)  # some clipped
     # a policy sample without a step (evaluation): the deterministic policy itself
     np.testing.assert_array_equal(learner.act(state, obs, jax.random.PRNGKey(2), True), greedy)
-    # the OU state restarts where an episode starts, then takes one step
-    x = jnp.ones((3, A, U))
+    # the OU state restarts where an episode starts, then takes one step (against the loop below)
+    x = jnp.asarray(np.random.default_rng(5).normal(size=(3, A, U)), jnp.float32)
     fresh = jnp.asarray([True, False, True])
     k = jax.random.PRNGKey(4)
-    np.testing.assert_allclose(learner.noise.step(x, k, fresh),
-                               C.ou_step(jnp.where(fresh[:, None, None], 0.0, x), k), rtol=1e-6)
-    chex.assert_shape(learner.noise.init(12), (12, A, U))
+    np.testing.assert_allclose(learner.noise.step(x, k, fresh), ou_noise_loop(x, k, fresh, shared=False), rtol=1e-6)
+    np.testing.assert_array_equal(learner.noise.init(12), np.zeros((12, A, U)))  # OUNoise.reset: mu = 0
     # shared_noise: the rollouts' states take one draw (two restarted rollouts stay equal)
     shared = get_method("maddpg").build(make_config("maddpg", n_rollouts=12, episode_length=25, shared_noise=True),
                                         continuous_env())
     got = np.asarray(shared.noise.step(x, k, fresh))
-    np.testing.assert_allclose(got, C.ou_step(jnp.where(fresh[:, None, None], 0.0, x), k, shared=True), rtol=1e-6)
+    np.testing.assert_allclose(got, ou_noise_loop(x, k, fresh, shared=True), rtol=1e-6)
     np.testing.assert_array_equal(got[0], got[2])
+
+
+def ou_noise_loop(x, key, fresh, shared: bool):
+    """maddpg-pytorch's ``OUNoise`` (``utils/noise.py``) per rollout and agent, as a loop: ``reset()`` sets the
+    state to ``mu * ones`` (mu = 0) where an episode starts; ``noise()`` takes ``dx = theta (mu - x) + sigma
+    randn(len(x))``, ``x += dx`` (theta 0.15, sigma 0.2).  The standard normals come from ``key``: one
+    ``[R, A, U]`` draw, or (``shared``) one ``[A, U]`` draw for every rollout."""
+    x, fresh = np.asarray(x, np.float64), np.asarray(fresh)
+    n_rollouts, n_agents, n_dims = x.shape
+    randn = np.asarray(jax.random.normal(key, (n_agents, n_dims) if shared else x.shape), np.float64)
+    out = np.empty_like(x)
+    for r in range(n_rollouts):
+        for i in range(n_agents):
+            state = np.zeros(n_dims) if fresh[r] else x[r, i].copy()  # reset(): mu * ones
+            z = randn[i] if shared else randn[r, i]
+            for d in range(n_dims):
+                dx = 0.15 * (0.0 - state[d]) + 0.2 * z[d]
+                state[d] = state[d] + dx
+            out[r, i] = state
+    return out
     assert np.all(got[0] != got[1])
 
 
@@ -120,6 +138,30 @@ def test_the_trainer_carries_the_noise_and_stores_the_actions_it_took():
     np.testing.assert_allclose(act_last, np.clip(np.asarray(greedy) + scale * np.asarray(state.noise), -1, 1),
                                rtol=1e-5, atol=1e-6)
     assert float(jnp.max(jnp.abs(act_last - greedy))) > 1e-3  # the noise is in it
-    # the step before the batch's first: every rollout's noise restarted, so after one step it is
-    # a single OU increment from zero; after five steps the process has moved on
     assert np.all(np.isfinite(np.asarray(metrics["episode_return"])))
+
+
+@pytest.mark.extended  # ~20 s (a trainer compile)
+def test_the_trainer_restarts_every_rollouts_noise_where_its_episode_starts(monkeypatch):
+    """The OU step replaced by a counter (``x + 1``): the trainer's exploration state then counts the steps
+    since it last restarted.  Two batches of 5-step episodes: 5 for every rollout and agent at the end (10
+    without the restart at the second episode's start), and each stored action is the policy's plus the
+    scale times its step's count (1 to 5 within each episode)."""
+    from maac_jax.methods import maddpg
+
+    monkeypatch.setattr(maddpg, "ou_step", lambda x, key, shared=False: x + 1.0)
+    config = get_method("maddpg").make_config(env="coop_nav", env_kwargs={"continuous": True}, n_rollouts=3,
+                                              episode_length=5, pol_hidden_dim=16, critic_hidden_dim=16,
+                                              batch_size=64, buffer_size=300, n_exploration_episodes=400,
+                                              init_noise_scale=0.01)
+    trainer = make_train(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    state, metrics = jax.jit(trainer.run, static_argnums=2)(state, 0, 2)
+    assert int(metrics["updates_in_batch"].sum()) == 0
+    np.testing.assert_array_equal(state.noise, np.full((3, 3, 2), 5.0))
+    for t in range(10):  # buffer rows: batch 0's steps 0-4, then batch 1's
+        greedy = np.asarray(trainer.act(state.learner, state.buffer.obs[t], jax.random.PRNGKey(9), False))
+        episode = (t // 5) * 3  # the code's ep_i at the batch's start
+        scale = 0.01 * (400 - episode) / 400
+        np.testing.assert_allclose(state.buffer.action[t], np.clip(greedy + scale * (t % 5 + 1), -1, 1),
+                                   rtol=1e-5, atol=1e-6, err_msg=f"step {t}")
