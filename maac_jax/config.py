@@ -119,6 +119,10 @@ class MethodConfig:
         vectors (``envs_jax.protocol``'s ``continuous_actions``).
       discrete_only: why it cannot, when that is in the method itself (COMA's
         counterfactual baseline enumerates actions); empty: not built yet.
+      absent_means: for a field added after runs were saved without it and whose
+        default is not what those runs did, the value that they did: a saved
+        config (``config.json``, a checkpoint's) lacking the field is read with
+        it (``critic_action_norm``: ``batch``, the rule before it existed).
     """
 
     name: ClassVar[str] = ""
@@ -128,6 +132,7 @@ class MethodConfig:
     auto_critic_hidden: ClassVar[bool] = False
     continuous_actions: ClassVar[bool] = False
     discrete_only: ClassVar[str] = ""
+    absent_means: ClassVar[dict] = {}
 
     def __post_init__(self):
         check_types(self)
@@ -256,7 +261,7 @@ class TrainConfig:
         unknown = set(method) - set(mcls.field_names())
         if unknown:
             raise ValueError(f"unknown {mcls.name} config fields: {', '.join(sorted(unknown))}")
-        d["method"] = mcls(**method)
+        d["method"] = mcls(**{**mcls.absent_means, **method})
         if "env_kwargs" in d:
             d["env_kwargs"] = tuple(sorted(dict(d["env_kwargs"]).items()))
         return cls(**d)

@@ -142,3 +142,26 @@ def explore(action, x, scale, mask=None):
     """The exploring action ``clip(action + scale * x, -1, 1)`` (with ``mask [A, U]``: zero padding)."""
     out = jnp.clip(action + scale * x, -1.0, 1.0)
     return out if mask is None else out * jnp.asarray(mask, action.dtype)
+
+
+# How actions enter a critic (the methods' ``critic_action_norm``).
+ACTION_NORMS = ("auto", "batch", "none")
+
+
+def check_action_norm(config) -> None:
+    """``ValueError`` unless ``config.critic_action_norm`` is one of :data:`ACTION_NORMS`."""
+    if config.critic_action_norm not in ACTION_NORMS:
+        raise ValueError(f"critic_action_norm must be one of {', '.join(ACTION_NORMS)}, "
+                         f"got {config.critic_action_norm!r}")
+
+
+def normalises_actions(config, continuous: bool) -> bool:
+    """Whether the critics of ``config`` (a method config with ``critic_action_norm``) normalise the actions with
+    the batch's statistics: ``batch``, or ``auto`` with discrete actions.  ``none`` with discrete actions is
+    refused: the one-hot actions keep the reference codes' batch norm."""
+    norm = config.critic_action_norm
+    if norm == "none" and not continuous:
+        raise ValueError("critic_action_norm 'none' is for continuous actions (a batch-wide shift of an agent's "
+                         "actions must reach its Q); discrete one-hot actions keep the batch norm of the reference "
+                         "codes ('auto' or 'batch')")
+    return norm == "batch" or (norm == "auto" and not continuous)

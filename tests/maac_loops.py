@@ -337,10 +337,11 @@ def tanh_gaussian_log_prob(xp, loc, std, u):
     return xp.sum(log_n - log_sech2, axis=1)
 
 
-def continuous_critic_forward(xp, p, obs, actions, dims, adims, heads, uniform=False):
+def continuous_critic_forward(xp, p, obs, actions, dims, adims, heads, uniform=False, normalise_actions=False):
     """The continuous attention critic, ``q_i [B]`` per agent: agent ``i``'s head reads ``[e_i, x_i]``
     (its own state-action encoding, where the discrete critic reads ``s_i``); ``actions [B, N, U]``
-    (agent ``i``'s first ``adims[i]`` entries are real)."""
+    (agent ``i``'s first ``adims[i]`` entries are real).  The encoder reads ``[BN(o_i), a_i]`` (the default,
+    ``critic_action_norm`` 'none'), or with ``normalise_actions`` ``BN([o_i, a_i])`` (the discrete rule)."""
     n = len(dims)
     width = obs.shape[-1]
     hidden = p["key"].shape[1]
@@ -350,7 +351,10 @@ def continuous_critic_forward(xp, p, obs, actions, dims, adims, heads, uniform=F
         o = obs[:, i, :d]
         k_sa = p["sa_encoder"]["kernel"][i]
         w_sa = xp.concatenate([k_sa[:d], k_sa[width:width + ad]], axis=0)
-        sa = bn_batch(xp, xp.concatenate([o, actions[:, i, :ad]], axis=1))
+        if normalise_actions:
+            sa = bn_batch(xp, xp.concatenate([o, actions[:, i, :ad]], axis=1))
+        else:
+            sa = xp.concatenate([bn_batch(xp, o), actions[:, i, :ad]], axis=1)
         sa_enc.append(lrelu(xp, sa @ w_sa + p["sa_encoder"]["bias"][i]))
         s = bn_batch(xp, o)
         s_enc.append(lrelu(xp, s @ p["state_encoder"]["kernel"][i, :d] + p["state_encoder"]["bias"][i]))
@@ -377,7 +381,7 @@ def replaced(xp, actions, i, a_i):
 
 
 def continuous_critic_targets(xp, target_critic, target_policy, reward, next_obs, eps, dims, adims, heads, gamma,
-                              reward_scale):
+                              reward_scale, normalise_actions=False):
     """``y_i = r_i + gamma Qbar_i(o', a') - log pibar_i(a'_i) / reward_scale``, ``a' = tanh(loc + std eps)``
     from the target policies (training mode); ``eps [B, N, U]`` the standard normal draws."""
     u_max = eps.shape[-1]
@@ -389,12 +393,13 @@ def continuous_critic_targets(xp, target_critic, target_policy, reward, next_obs
         a = xp.tanh(u)
         acts.append(xp.concatenate([a, xp.zeros((a.shape[0], u_max - ad))], axis=1))
         log_pis.append(tanh_gaussian_log_prob(xp, loc, std, u))
-    next_q = continuous_critic_forward(xp, target_critic, next_obs, xp.stack(acts, axis=1), dims, adims, heads)
+    next_q = continuous_critic_forward(xp, target_critic, next_obs, xp.stack(acts, axis=1), dims, adims, heads,
+                                       normalise_actions=normalise_actions)
     return [reward[:, i] + gamma * next_q[i] - log_pis[i] / reward_scale for i in range(len(dims))]
 
 
 def continuous_policy_losses(xp, policy, policy_values, critic, obs, eps, eps_samples, dims, adims, heads,
-                             reward_scale, policy_reg, stop_gradient=lambda x: x):
+                             reward_scale, policy_reg, stop_gradient=lambda x: x, normalise_actions=False):
     """Per-agent policy losses with continuous actions (a list).
 
     All agents' actions ``a = tanh(loc + std eps)`` from the current policies (training mode); the
@@ -417,7 +422,7 @@ def continuous_policy_losses(xp, policy, policy_values, critic, obs, eps, eps_sa
         drawn_u.append(u)
         drawn_a.append(pads(np.tanh(u), ad))
     actions = np.stack(drawn_a, axis=1)
-    q = continuous_critic_forward(np, critic, obs, actions, dims, adims, heads)
+    q = continuous_critic_forward(np, critic, obs, actions, dims, adims, heads, normalise_actions=normalise_actions)
     losses = []
     for i, ad in enumerate(adims):
         loc_c, std_c = gaussian_parts(np, outs_c[i], ad, u_max)
@@ -425,7 +430,7 @@ def continuous_policy_losses(xp, policy, policy_values, critic, obs, eps, eps_sa
         for k in range(eps_samples.shape[0]):
             a_k = pads(np.tanh(loc_c + std_c * eps_samples[k, :, i, :ad]), ad)
             samples.append(continuous_critic_forward(np, critic, obs, replaced(np, actions, i, a_k), dims, adims,
-                                                     heads)[i])
+                                                     heads, normalise_actions=normalise_actions)[i])
         baseline = np.mean(samples, axis=0)
         loc, std = gaussian_parts(xp, outs[i], ad, u_max)
         log_pi = tanh_gaussian_log_prob(xp, loc, std, drawn_u[i])

@@ -33,9 +33,14 @@ A, W, U, B, K, HEADS, HIDDEN = 3, 6, 3, 8, 4, 2, 8
 CFG = LossConfig(gamma=0.95, reward_scale=10.0, policy_reg=1e-3)
 
 
-def nets():
+# Both rules for the actions' entry into the critics (``critic_action_norm``): as they are (False, the default
+# for continuous actions) and batch-normalised with the observations (True, the discrete rule).
+NORMS = pytest.mark.parametrize("normalise", [False, True], ids=["actions-raw", "actions-batch-norm"])
+
+
+def nets(normalise=False):
     critic = AttentionCritic(obs_dims=DIMS, n_actions=U, hidden_dim=HIDDEN, attend_heads=HEADS, continuous=True,
-                             action_dims=ADIMS)
+                             action_dims=ADIMS, normalise_actions=normalise)
     policy = gaussian_policies(obs_dims=DIMS, action_dims=ADIMS, hidden_dim=HIDDEN)
     return critic, policy
 
@@ -49,8 +54,8 @@ def data(rng):
                  next_obs=jnp.asarray(rng.normal(size=(B, A, W)) * mask))
 
 
-def params(seed):
-    critic, policy = nets()
+def params(seed, normalise=False):
+    critic, policy = nets(normalise)
     rng = np.random.default_rng(seed)
     batch = data(rng)
     k = jax.random.split(jax.random.PRNGKey(seed), 4)
@@ -65,9 +70,10 @@ def params(seed):
     return critic, policy, batch, as64(cp), as64(tcp), as64(pv), as64(tpv)
 
 
-def test_sample_q_equals_whole_critic_calls_with_the_own_action_replaced():
+@NORMS
+def test_sample_q_equals_whole_critic_calls_with_the_own_action_replaced(normalise):
     with jax.enable_x64(True):
-        critic, _, batch, cp, _, _, _ = params(0)
+        critic, _, batch, cp, _, _, _ = params(0, normalise)
         own = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (K, B, A, U)))
         q, sample_q, aux = critic.apply({"params": cp}, batch.obs, batch.action, own_samples=own)
         chex.assert_shape(q, (B, A))
@@ -82,16 +88,17 @@ def test_sample_q_equals_whole_critic_calls_with_the_own_action_replaced():
                 np.testing.assert_allclose(sample_q[k, :, i], whole[:, i], rtol=1e-10, atol=1e-12)
         # and the transcription's critic agrees with the module
         want = L.continuous_critic_forward(np, L.to64(cp), np.asarray(batch.obs), np.asarray(batch.action), DIMS,
-                                           ADIMS, HEADS)
+                                           ADIMS, HEADS, normalise_actions=normalise)
         np.testing.assert_allclose(q, np.stack(want, axis=1), rtol=1e-10, atol=1e-12)
         # padded action entries are never read
         junk = batch.action + 7.0 * (np.arange(U)[None, None] >= np.array(ADIMS)[None, :, None])
         np.testing.assert_allclose(critic.apply({"params": cp}, batch.obs, junk)[0], q, rtol=1e-12)
 
 
-def test_critic_loss_and_gradient_match_the_loop_in_float64():
+@NORMS
+def test_critic_loss_and_gradient_match_the_loop_in_float64(normalise):
     with jax.enable_x64(True):
-        critic, policy, batch, cp, tcp, pv, tpv = params(2)
+        critic, policy, batch, cp, tcp, pv, tpv = params(2, normalise)
         regulariser, metrics = attention_regulariser(1e-3)
         dist = TanhGaussian(ADIMS)
         critic_loss, _ = make_continuous_losses(policy, dist, critic, CFG, K, regulariser, metrics)
@@ -100,12 +107,12 @@ def test_critic_loss_and_gradient_match_the_loop_in_float64():
         eps = np.asarray(jax.random.normal(key, (B, A, U)))  # the target actions' draws
         ys = L.continuous_critic_targets(np, L.to64(tcp), L.to64(tpv["params"]), np.asarray(batch.reward),
                                          np.asarray(batch.next_obs), eps, DIMS, ADIMS, HEADS, CFG.gamma,
-                                         CFG.reward_scale)
+                                         CFG.reward_scale, normalise_actions=normalise)
         ys = [np.asarray(y) for y in ys]
 
         def loop_loss(xp, p):
             qs = L.continuous_critic_forward(xp, p, np.asarray(batch.obs), np.asarray(batch.action), DIMS, ADIMS,
-                                             HEADS)
+                                             HEADS, normalise_actions=normalise)
             mse = sum(xp.mean((qs[i] - ys[i]) ** 2) for i in range(A))
             return mse + jnp.sum(regulariser(critic.apply({"params": p}, batch.obs, batch.action)[2])) \
                 if xp is jnp else mse
@@ -118,9 +125,10 @@ def test_critic_loss_and_gradient_match_the_loop_in_float64():
         assert float(loss) > float(jnp.sum(met["critic_mse"]))  # the attention penalty is in the loss
 
 
-def test_policy_loss_and_gradient_match_the_loop_in_float64():
+@NORMS
+def test_policy_loss_and_gradient_match_the_loop_in_float64(normalise):
     with jax.enable_x64(True):
-        critic, policy, batch, cp, _, pv, _ = params(3)
+        critic, policy, batch, cp, _, pv, _ = params(3, normalise)
         dist = TanhGaussian(ADIMS)
         _, policy_loss = make_continuous_losses(policy, dist, critic, CFG, K)
         key = jax.random.PRNGKey(7)
@@ -131,10 +139,11 @@ def test_policy_loss_and_gradient_match_the_loop_in_float64():
         eps_k = np.asarray(jax.random.normal(k_base, (K, B, A, U)))
         args = (np.asarray(batch.obs), eps, eps_k, DIMS, ADIMS, HEADS, CFG.reward_scale, CFG.policy_reg)
         p64 = L.to64(pv["params"])
-        want = L.continuous_policy_losses(np, p64, p64, L.to64(cp), *args)
+        want = L.continuous_policy_losses(np, p64, p64, L.to64(cp), *args, normalise_actions=normalise)
         np.testing.assert_allclose(met["policy_loss"], np.asarray(want), rtol=1e-9, atol=1e-12)
         want_grad = jax.jit(jax.grad(lambda p: sum(L.continuous_policy_losses(
-            jnp, p, p64, L.to64(cp), *args, stop_gradient=jax.lax.stop_gradient))))(jax.tree.map(jnp.asarray, p64))
+            jnp, p, p64, L.to64(cp), *args, stop_gradient=jax.lax.stop_gradient, normalise_actions=normalise))))(
+            jax.tree.map(jnp.asarray, p64))
         for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(grad), jax.tree.leaves(want_grad)):
             np.testing.assert_allclose(g, w, rtol=1e-7, atol=1e-12, err_msg=jax.tree_util.keystr(path))
         assert float(jnp.max(jnp.abs(grad["fc1"]["kernel"]))) > 1e-6  # the advantage reaches the policy
@@ -231,15 +240,16 @@ def test_the_k_sample_baseline_of_the_policy_loss_is_unbiased_on_a_quadratic_cri
         np.testing.assert_allclose(ratio, 1 / np.sqrt(8), rtol=0.1)
 
 
-def test_maddpg_sac_continuous_critic_reads_all_actions_and_its_samples_are_whole_calls():
-    """MADDPG+SAC's concatenating critics with action vectors: ``Q_i = fc3 LReLU(fc2 LReLU(fc1 [BN(o),
-    BN(a)]))`` over every agent's true entries (a loop over agents here), and ``sample_q`` equal to
-    whole calls with agent ``i``'s action replaced."""
+@NORMS
+def test_maddpg_sac_continuous_critic_reads_all_actions_and_its_samples_are_whole_calls(normalise):
+    """MADDPG+SAC's concatenating critics with action vectors: ``Q_i = fc3 LReLU(fc2 LReLU(fc1 [BN(o), a]))``
+    (``BN(a)`` with ``normalise``) over every agent's true entries (a loop over agents here), and ``sample_q``
+    equal to whole calls with agent ``i``'s action replaced."""
     from maac_jax.methods.critics import ConcatenatingCritics
 
     with jax.enable_x64(True):
         critic = ConcatenatingCritics(obs_dims=DIMS, n_actions=U, hidden_dim=HIDDEN, continuous=True,
-                                      action_dims=ADIMS)
+                                      action_dims=ADIMS, normalise_actions=normalise)
         batch = data(np.random.default_rng(4))
         cp = critic.init(jax.random.PRNGKey(4), batch.obs, batch.action)["params"]
         cp = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), cp)
@@ -247,7 +257,8 @@ def test_maddpg_sac_continuous_critic_reads_all_actions_and_its_samples_are_whol
         q, sample_q, _ = critic.apply({"params": cp}, batch.obs, batch.action, own_samples=own)
         obs, act, p = np.asarray(batch.obs), np.asarray(batch.action), L.to64(cp)
         o = L.bn_batch(np, np.concatenate([obs[:, j, :d] for j, d in enumerate(DIMS)], axis=1))
-        a = L.bn_batch(np, np.concatenate([act[:, j, :d] for j, d in enumerate(ADIMS)], axis=1))
+        a = np.concatenate([act[:, j, :d] for j, d in enumerate(ADIMS)], axis=1)
+        a = L.bn_batch(np, a) if normalise else a
         for i in range(A):
             h = L.lrelu(np, o @ p["fc1"]["obs_kernel"][i] + a @ p["fc1"]["action_kernel"][i] + p["fc1"]["bias"][i])
             h = L.lrelu(np, h @ p["fc2"]["kernel"][i] + p["fc2"]["bias"][i])

@@ -80,13 +80,17 @@ def to64(tree):
     return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
 
 
-def mlp(xp, p, a, x, rows, tanh=False):
+def mlp(xp, p, a, x, rows, tanh=False, raw_from=None):
     """maddpg-pytorch's MLPNetwork of agent ``a`` in training mode on ``x [B, w]``; ``rows`` are the
     positions of ``x``'s columns in the (padded) input of the stacked weights.  ``tanh``: the continuous
-    policy's output function."""
+    policy's output function.  ``raw_from``: the columns from there on (a critic's actions, with
+    ``critic_action_norm`` 'none') skip the normalisation and get the affine scale and bias alone."""
     mean = xp.mean(x, axis=0)
     var = xp.mean((x - mean) ** 2, axis=0)
-    h = (x - mean) / xp.sqrt(var + EPS) * p["input_norm"]["scale"][a][rows] + p["input_norm"]["bias"][a][rows]
+    normed = (x - mean) / xp.sqrt(var + EPS)
+    if raw_from is not None:
+        normed = xp.concatenate([normed[:, :raw_from], x[:, raw_from:]], axis=1)
+    h = normed * p["input_norm"]["scale"][a][rows] + p["input_norm"]["bias"][a][rows]
     h = xp.maximum(h @ p["fc1"]["kernel"][a][rows] + p["fc1"]["bias"][a], 0.0)
     h = xp.maximum(h @ p["fc2"]["kernel"][a] + p["fc2"]["bias"][a], 0.0)
     out = h @ p["fc3"]["kernel"][a] + p["fc3"]["bias"][a]
@@ -118,19 +122,26 @@ def stored_action(batch, j, continuous):
     return np.eye(U)[np.asarray(batch.action)[:, j]]
 
 
-def loop_critic_loss(xp, cp, tcp, tpp, batch, i, centralised, gamma, continuous=False):
-    """Continuous: the target actions are the target policies' tanh outputs (no noise, no clamp)."""
+def obs_columns(centralised, i):
+    """How many of critic ``i``'s input columns are observations (the actions follow)."""
+    return sum(DIMS) if centralised else DIMS[i]
+
+
+def loop_critic_loss(xp, cp, tcp, tpp, batch, i, centralised, gamma, continuous=False, raw_actions=False):
+    """Continuous: the target actions are the target policies' tanh outputs (no noise, no clamp).
+    ``raw_actions``: the critic's actions skip its input normalisation (``critic_action_norm`` 'none')."""
+    raw_from = obs_columns(centralised, i) if raw_actions else None
     n = len(DIMS)
     nobs = np.asarray(batch.next_obs, np.float64)
     tgt = [mlp(np, tpp, j, nobs[:, j, :DIMS[j]], slice(DIMS[j]), tanh=continuous) for j in range(n)]
     tgt = tgt if continuous else [greedy(t) for t in tgt]
     parts, rows = critic_in(centralised, i, nobs, tgt)
-    next_q = mlp(np, tcp, i, np.concatenate(parts, axis=1), rows)[:, 0]
+    next_q = mlp(np, tcp, i, np.concatenate(parts, axis=1), rows, raw_from=raw_from)[:, 0]
     y = np.asarray(batch.reward, np.float64)[:, i] + gamma * next_q
     obs = np.asarray(batch.obs, np.float64)
     acts = [stored_action(batch, j, continuous) for j in range(n)]
     parts, rows = critic_in(centralised, i, obs, acts)
-    q = mlp(xp, cp, i, xp.concatenate(parts, axis=1), rows)[:, 0]
+    q = mlp(xp, cp, i, xp.concatenate(parts, axis=1), rows, raw_from=raw_from)[:, 0]
     total = 0.0
     for b in range(B):
         total = total + (q[b] - y[b]) ** 2
@@ -138,7 +149,7 @@ def loop_critic_loss(xp, cp, tcp, tpp, batch, i, centralised, gamma, continuous=
 
 
 def loop_policy_loss(xp, pp, cp, batch, gumbel, i, centralised, rule, temperature, reg, stop_gradient,
-                     continuous=False):
+                     continuous=False, raw_actions=False):
     """Continuous: agent ``i``'s action is its policy's tanh output (the pathwise gradient; ``gumbel``
     unused), the others' (``current``) their policies' outputs, the regulariser on the action."""
     n = len(DIMS)
@@ -162,7 +173,8 @@ def loop_policy_loss(xp, pp, cp, batch, gumbel, i, centralised, rule, temperatur
         else:
             acts.append(stored_action(batch, j, continuous))
     parts, rows = critic_in(centralised, i, obs, acts)
-    q = mlp(xp, cp, i, xp.concatenate(parts, axis=1), rows)[:, 0]
+    q = mlp(xp, cp, i, xp.concatenate(parts, axis=1), rows,
+            raw_from=obs_columns(centralised, i) if raw_actions else None)[:, 0]
     return -xp.mean(q) + reg * xp.mean(logits ** 2)
 
 

@@ -5,7 +5,8 @@
   policies, target actions the target policies' outputs, the pathwise policy
   gradient, the regulariser on the action; ``test_maddpg``'s transcription
   with ``continuous=True``): every weight, target, statistic, Adam moment and
-  metric to 1e-8.
+  metric to 1e-8, with the critics' actions as they are (the default) and
+  batch-normalised (``critic_action_norm='batch'``, the code's own rule).
 - Acting: greedy is the policy's output; exploring adds the OU state times
   the code's annealed scale (``ep_i`` = batch x rollouts) and clips to
   ``[-1, 1]``; the trainer carries the OU state per rollout, restarts it at
@@ -41,14 +42,20 @@ def random_batch(rng):
                  reward=jnp.asarray(rng.normal(size=(B, A))), next_obs=jnp.asarray(rng.normal(size=(B, A, W)) * mask))
 
 
-@pytest.mark.parametrize("method,rule", [("maddpg", "current"),
-                                         pytest.param("maddpg", "buffer", marks=pytest.mark.extended),
-                                         pytest.param("ddpg", None, marks=pytest.mark.extended)])
-def test_whole_continuous_update_iteration_matches_the_loop_in_float64(method, rule):
+@pytest.mark.parametrize("method,rule,norm", [("maddpg", "current", "auto"), ("maddpg", "current", "batch"),
+                                              pytest.param("maddpg", "buffer", "auto", marks=pytest.mark.extended),
+                                              pytest.param("ddpg", None, "auto", marks=pytest.mark.extended),
+                                              pytest.param("ddpg", None, "batch", marks=pytest.mark.extended)])
+def test_whole_continuous_update_iteration_matches_the_loop_in_float64(method, rule, norm):
+    """``norm``: the critics' actions as they are (``auto``, the default) or batch-normalised as the code's
+    input ``BatchNorm1d`` does (``batch``)."""
     kw = dict(other_actions=rule) if rule else {}
-    # clips between the agents' gradient norms (measured: critics 9-11.7 maddpg, 3.6-8.1 ddpg; policies
-    # 0.72-1.04 maddpg, 0.17-1.09 ddpg)
-    critic_clip, policy_clip = (10.0, 0.9) if method == "maddpg" else (5.0, 0.5)
+    kw["critic_action_norm"] = norm
+    # clips between the agents' gradient norms, measured unclipped: batch-normalised actions, critics 9-11.7
+    # maddpg, 3.6-8.1 ddpg, policies 0.72-1.04 maddpg, 0.17-1.09 ddpg; actions as they are, critics 8.0-12.7
+    # maddpg, 2.8-9.0 ddpg, policies 0.39-0.68 (current) / 0.33-0.82 (buffer) maddpg, 0.60-0.87 ddpg
+    critic_clip, policy_clip = {("maddpg", "batch"): (10.0, 0.9), ("ddpg", "batch"): (5.0, 0.5),
+                                ("maddpg", "auto"): (10.0, 0.5), ("ddpg", "auto"): (5.0, 0.7)}[method, norm]
     config = make_config(method, tau=0.3, pi_lr=0.01, q_lr=0.01, critic_clip=critic_clip, policy_clip=policy_clip,
                          **kw)
     cfg = config.method

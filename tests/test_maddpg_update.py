@@ -187,6 +187,7 @@ def loop_update(cfg, method, s, batches, gumbels, continuous=False):
     """maddpg-pytorch's iteration: agent after agent critic then policy, then the soft target updates
     (``continuous``: its continuous mode, ``test_maddpg``'s transcription with ``continuous=True``)."""
     centralised, rule = method == "maddpg", (cfg.other_actions if method == "maddpg" else "buffer")
+    raw = continuous and cfg.critic_action_norm != "batch"  # the critics' actions as they are
     f = learner_of(s)
     pp, cp = numpy_tree(f.policy_params), numpy_tree(f.critic_params)
     tpp, tcp = numpy_tree(f.target_policy_params), numpy_tree(f.target_critic_params)
@@ -198,15 +199,16 @@ def loop_update(cfg, method, s, batches, gumbels, continuous=False):
     for i in range(A):
         b, g = batches[i], np.asarray(gumbels[i], np.float64)
         # critic i: target from the (fixed) target networks, one clipped Adam step of its own optimiser
-        m["critic_loss"].append(loop_critic_loss(np, cp, tcp, tpp, b, i, centralised, cfg.gamma, continuous))
-        grad = jax.grad(lambda p: loop_critic_loss(jnp, p, tcp, tpp, b, i, centralised, cfg.gamma, continuous))(
+        m["critic_loss"].append(loop_critic_loss(np, cp, tcp, tpp, b, i, centralised, cfg.gamma, continuous, raw))
+        grad = jax.grad(lambda p: loop_critic_loss(jnp, p, tcp, tpp, b, i, centralised, cfg.gamma, continuous, raw))(
             jax.tree.map(jnp.asarray, cp))
         grad, norm = L.torch_clip(agent_slice(grad, i), cfg.critic_clip)
         m["critic_grad_norm"].append(norm)
         cp, copt = adam_step(cp, grad, copt, i, cfg.q_lr)
         # policy i: through the critic just updated, the others' policies as they are now
         args = (b, g, i, centralised, rule, cfg.gumbel_temperature, cfg.policy_reg)
-        m["policy_loss"].append(loop_policy_loss(np, pp, cp, *args, stop_gradient=lambda x: x, continuous=continuous))
+        m["policy_loss"].append(loop_policy_loss(np, pp, cp, *args, stop_gradient=lambda x: x, continuous=continuous,
+                                                 raw_actions=raw))
         out = mlp(np, pp, i, np.asarray(b.obs)[:, i, :DIMS[i]], slice(DIMS[i]), tanh=continuous)
         if continuous:
             m[spread].append(np.sqrt(np.mean(out ** 2)))
@@ -214,7 +216,7 @@ def loop_update(cfg, method, s, batches, gumbels, continuous=False):
             p = L.softmax(np, out)
             m[spread].append(-np.mean(np.sum(p * np.log(p), axis=1)))
         grad = jax.grad(lambda q: loop_policy_loss(jnp, q, cp, *args, stop_gradient=jax.lax.stop_gradient,
-                                                   continuous=continuous))(
+                                                   continuous=continuous, raw_actions=raw))(
             jax.tree.map(jnp.asarray, pp))
         grad, norm = L.torch_clip(agent_slice(grad, i), cfg.policy_clip)
         m["policy_grad_norm"].append(norm)

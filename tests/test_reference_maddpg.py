@@ -186,8 +186,11 @@ def _ours(method, x64, continuous=False):
 
     With ``x64`` (in a process of its own: it turns ``jax_enable_x64`` on) the state is cast to float64 after the fill, so the
     updates run in float64 on the same (float32-valued) buffer contents.  ``continuous``: continuous Cooperative
-    Navigation (3 agents, observations of 18, force vectors of 2), the buffer filled with uniform actions."""
-    env_name, kw = ("coop_nav", dict(env_kwargs={"continuous": True})) if continuous else ("rover_tower", {})
+    Navigation (3 agents, observations of 18, force vectors of 2), the buffer filled with uniform actions, and
+    the code's own input batch norm over the critics' actions (``critic_action_norm='batch'``; the default for
+    continuous actions leaves them unnormalised)."""
+    env_name, kw = ("coop_nav", dict(env_kwargs={"continuous": True}, critic_action_norm="batch")) if continuous \
+        else ("rover_tower", {})
     cfg = default_config(env_name, method=method, pol_hidden_dim=64, critic_hidden_dim=64, buffer_size=12_000, **kw)
     tr = make_train(cfg, check_memory=False)
     env = tr.env

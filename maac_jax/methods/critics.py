@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs_jax.protocol import action_sizes, is_continuous
+from maac_jax.continuous import normalises_actions
 from maac_jax.methods.base import COUNTERFACTUAL_NEEDS_DISCRETE
 from maac_jax.methods.sac import CriticParts, SACConfig, make_sac_learner
 from maac_jax.networks import BN_EPS, StackedDense, leaky_relu
@@ -180,9 +181,11 @@ class ConcatenatingCritics(nn.Module):
     size): critic ``i`` reads every agent's action vector, its own included
     (``fan_in = sum(obs_dims) + sum(action_dims)``), and gives one value ``q_i
     = fc3_i(...)``; ``own_samples [K, B, A, U]`` gives ``sample_q [K, B, A]``,
-    ``Q_i`` with agent ``i``'s action replaced by sample ``k`` (its batch norm
-    on that sample's batch, as ``K`` calls on the replaced batches would).
-    Returns ``(q, sample_q or None, {})``.
+    ``Q_i`` with agent ``i``'s action replaced by sample ``k``.  Returns ``(q,
+    sample_q or None, {})``.  ``normalise_actions``: the actions batch-normalised
+    like the observations (with each sample's batch, as ``K`` calls on the
+    replaced batches would); without it they enter as they are, so that a
+    batch-wide shift of an agent's actions changes the ``Q`` that reads them.
     """
 
     obs_dims: Sequence[int]
@@ -190,6 +193,7 @@ class ConcatenatingCritics(nn.Module):
     hidden_dim: int = 128
     continuous: bool = False
     action_dims: Sequence[int] | None = None
+    normalise_actions: bool = True
 
     @nn.compact
     def __call__(self, obs, actions, own_samples=None):
@@ -214,14 +218,15 @@ class ConcatenatingCritics(nn.Module):
         def q_of(o_in, a):  # o_in [B', S], a [A, B', sum(a_dims)] -> [A, B']
             return fc3(leaky_relu(fc2(leaky_relu(fc1(o_in, a)))))[..., 0]
 
-        joint = _normalise(true_entries(actions, a_dims), axis=0)  # [B, sum(a_dims)], the same for every critic
+        norm = _normalise if self.normalise_actions else (lambda x, axis: x)
+        joint = norm(true_entries(actions, a_dims), axis=0)  # [B, sum(a_dims)], the same for every critic
         q = q_of(o, jnp.broadcast_to(joint[None], (n_agents,) + joint.shape))
         if own_samples is None:
             return jnp.swapaxes(q, 0, 1), None, {}
         k, n_batch = own_samples.shape[0], obs.shape[0]
         own_row = np.eye(n_agents, dtype=bool)[None, :, None, :, None]  # [1, critic i, 1, agent i's slot, 1]
         per_critic = jnp.where(own_row, own_samples[:, None], actions[None, None])  # [K, A, B, A, U]
-        a = _normalise(true_entries(per_critic, a_dims), axis=2)  # each sample's batch statistics
+        a = norm(true_entries(per_critic, a_dims), axis=2)  # each sample's batch statistics
         a = jnp.moveaxis(a, 0, 1).reshape(n_agents, k * n_batch, -1)
         q_k = q_of(jnp.tile(o, (k, 1)), a).reshape(n_agents, k, n_batch)
         return jnp.swapaxes(q, 0, 1), jnp.moveaxis(q_k, 0, 2), {}
@@ -274,7 +279,8 @@ def maddpg_sac_critic(config, env):
     continuous = is_continuous(env)
     return CriticParts(ConcatenatingCritics(obs_dims=tuple(env.obs_dims), n_actions=max(action_sizes(env)),
                                             hidden_dim=config.method.critic_hidden_dim, continuous=continuous,
-                                            action_dims=tuple(env.action_dims) if continuous else None))
+                                            action_dims=tuple(env.action_dims) if continuous else None,
+                                            normalise_actions=normalises_actions(config.method, continuous)))
 
 
 # COMA's critic parameters: all of them are shared by the agents.
@@ -296,6 +302,7 @@ def coma_sac_critic(config, env):
     MAAC clips its scaled gradient (both shared and per-agent parts) to that
     same threshold.
     """
+    normalises_actions(config.method, is_continuous(env))  # its one-hot actions are always normalised: refuses 'none'
     return CriticParts(SharedCritic(obs_dims=tuple(env.obs_dims), n_actions=max(env.n_actions),
                                     hidden_dim=config.method.critic_hidden_dim), shared=COMA_SHARED_PARAMS)
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from envs_jax.protocol import action_sizes, is_continuous
 from maac_jax.config import require
+from maac_jax.continuous import normalises_actions
 from maac_jax.methods.sac import CriticParts, SACConfig, make_sac_learner
 from maac_jax.networks import AgentBatchNorm, StackedDense, _uniform_init, batch_norm, input_mask, leaky_relu
 
@@ -98,11 +99,14 @@ class AttentionCritic(nn.Module):
     ``x_i`` does not depend on ``a_i``: ``own_samples [K, B, A, U]`` (each
     agent's own alternative actions) gives ``sample_q [K, B, A]``, ``Q_i`` with
     ``a_i`` replaced by sample ``k`` and everything else as given, at the cost
-    of ``K`` own encodings and heads, not ``K`` critics.  Each sample's batch
-    norm uses that sample's batch statistics, exactly as ``K`` calls of the
-    critic on the replaced batches would (the critic's batch norms always
-    use the batch's statistics).  Returns ``(q [B, A], sample_q or None,
-    attention)``.
+    of ``K`` own encodings and heads, not ``K`` critics.  Returns ``(q [B, A],
+    sample_q or None, attention)``.  ``normalise_actions`` (continuous only):
+    with it (the discrete critic's rule) ``[o_i, a_i]`` is normalised with the
+    batch's statistics, each sample's with that sample's batch, exactly as
+    ``K`` calls of the critic on the replaced batches would; without it only
+    ``o_i`` is, and ``a_i`` enters as it is, so that a batch-wide shift or
+    rescaling of an agent's actions changes its ``Q`` (``critic_action_norm``,
+    ``docs/methods.md``).
     """
 
     obs_dims: Sequence[int]
@@ -112,6 +116,7 @@ class AttentionCritic(nn.Module):
     uniform_attention: bool = False
     continuous: bool = False
     action_dims: Sequence[int] | None = None
+    normalise_actions: bool = True
 
     @nn.compact
     def __call__(self, obs, actions, own_samples=None):
@@ -136,12 +141,16 @@ class AttentionCritic(nn.Module):
         head_dim = self.hidden_dim // self.attend_heads
 
         obs_t = jnp.swapaxes(obs, 0, 1)  # agent-major [A, B, D]
-        sa_in = jnp.concatenate([obs_t, jnp.swapaxes(onehot, 0, 1)], axis=-1)
-        sa_in = AgentBatchNorm(track_running_stats=False, name="sa_norm")(sa_in, True)
+        s_in = AgentBatchNorm(track_running_stats=False, name="state_norm")(obs_t, True)
+        raw_actions = self.continuous and not self.normalise_actions
+        if raw_actions:  # the observations normalised, the actions as they are
+            sa_in = jnp.concatenate([s_in, jnp.swapaxes(onehot, 0, 1)], axis=-1)
+        else:
+            sa_in = jnp.concatenate([obs_t, jnp.swapaxes(onehot, 0, 1)], axis=-1)
+            sa_in = AgentBatchNorm(track_running_stats=False, name="sa_norm")(sa_in, True)
         sa_mask = np.concatenate([input_mask(dims, width), input_mask(a_dims, u)], axis=1)
         sa_encoder = StackedDense(self.hidden_dim, fan_in=dims + a_dims, in_mask=sa_mask, name="sa_encoder")
         e = leaky_relu(sa_encoder(sa_in))
-        s_in = AgentBatchNorm(track_running_stats=False, name="state_norm")(obs_t, True)
         s = leaky_relu(StackedDense(self.hidden_dim, fan_in=dims, in_dims=dims, name="state_encoder")(s_in))
 
         bound = np.full(self.attend_heads, 1.0 / np.sqrt(self.hidden_dim))
@@ -180,9 +189,11 @@ class AttentionCritic(nn.Module):
             if own_samples is None:
                 return q, None, attention
             k = own_samples.shape[0]
-            own = jnp.concatenate([jnp.broadcast_to(obs_t[:, None], (n_agents, k) + obs_t.shape[1:]),
+            own = jnp.concatenate([jnp.broadcast_to((s_in if raw_actions else obs_t)[:, None],
+                                                    (n_agents, k) + obs_t.shape[1:]),
                                    jnp.moveaxis(own_samples, 2, 0)], axis=-1)  # [A, K, B, D + U]
-            own = batch_norm(own, jnp.mean(own, axis=2, keepdims=True), jnp.var(own, axis=2, keepdims=True))
+            if not raw_actions:
+                own = batch_norm(own, jnp.mean(own, axis=2, keepdims=True), jnp.var(own, axis=2, keepdims=True))
             e_k = leaky_relu(sa_encoder(own.reshape(n_agents, k * n_batch, -1)))
             x_k = jnp.broadcast_to(x[:, None], (n_agents, k) + x.shape[1:]).reshape(n_agents, k * n_batch, hid)
             q_k = head_fc2(leaky_relu(head_fc1(jnp.concatenate([e_k, x_k], axis=-1))))[..., 0]
@@ -230,7 +241,8 @@ def attention_critic(config, env, uniform: bool) -> CriticParts:
     continuous = is_continuous(env)
     module = AttentionCritic(obs_dims=tuple(env.obs_dims), n_actions=max(action_sizes(env)),
                              hidden_dim=m.critic_hidden_dim, attend_heads=m.attend_heads, uniform_attention=uniform,
-                             continuous=continuous, action_dims=tuple(env.action_dims) if continuous else None)
+                             continuous=continuous, action_dims=tuple(env.action_dims) if continuous else None,
+                             normalise_actions=normalises_actions(m, continuous))
     return CriticParts(module, SHARED_CRITIC_PARAMS, regulariser, metrics, ("attention_entropy",))
 
 

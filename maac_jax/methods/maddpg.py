@@ -29,7 +29,7 @@ import optax
 from envs_jax.protocol import action_sizes, is_continuous
 from maac_jax.config import MethodConfig, require
 from maac_jax.continuous import explore as explore_action
-from maac_jax.continuous import noise_scale, ou_reset, ou_step
+from maac_jax.continuous import check_action_norm, noise_scale, normalises_actions, ou_reset, ou_step
 from maac_jax.methods.base import EVERYTHING, ActorCriticState, Exploration, Learner
 from maac_jax.methods.critics import true_entries
 from maac_jax.methods.sac import NO_MASKS, check_critic_hidden
@@ -62,6 +62,12 @@ class DDPGConfig(MethodConfig):
       shared_noise: continuous actions: one OU process per agent whose draws
         drive every rollout (``maddpg-pytorch``'s ``main.py``: its agent's noise
         vector is added to all its threads' actions) instead of one per rollout.
+      critic_action_norm: how actions enter the critics' input batch norm:
+        ``batch`` (normalised with the batch's statistics, then the affine
+        scale and bias, as the observations: the code's ``BatchNorm1d`` over
+        the whole input), ``none`` (the affine scale and bias alone; continuous
+        actions only) or ``auto`` (``batch`` for discrete actions, ``none`` for
+        continuous ones).
     """
 
     name = "ddpg"
@@ -81,9 +87,12 @@ class DDPGConfig(MethodConfig):
     init_noise_scale: float = 0.3
     final_noise_scale: float = 0.0
     shared_noise: bool = False
+    critic_action_norm: str = "auto"
+    absent_means = dict(critic_action_norm="batch")  # saved before the field existed
     continuous_actions = True
 
     def validate(self) -> None:
+        check_action_norm(self)
         require(self, ">=1", "pol_hidden_dim", "n_exploration_episodes")
         check_critic_hidden(self)
         require(self, ">0", "pi_lr", "q_lr", "policy_clip", "critic_clip", "gumbel_temperature")
@@ -123,9 +132,12 @@ class AffineBatchNorm(nn.Module):
     batch's biased statistics and, with ``track_running_stats``, moves the
     running averages (momentum 0.1, unbiased variance: PyTorch's rule);
     eval mode uses the running averages.  Parameters and statistics ``[A, W]``.
+    An input in parts (a tuple) is normalised part by part, except the parts
+    numbered in ``raw_parts``, which get the affine scale and bias alone.
     """
 
     track_running_stats: bool = True
+    raw_parts: tuple = ()
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -137,11 +149,14 @@ class AffineBatchNorm(nn.Module):
             scale = self.param("scale", nn.initializers.ones, shape)
             bias = self.param("bias", nn.initializers.zeros, shape)
             out, lo = [], 0
-            for p, w in zip(x, widths):
-                y = batch_norm(p, jnp.mean(p, axis=1, keepdims=True), jnp.var(p, axis=1, keepdims=True))
+            for n, (p, w) in enumerate(zip(x, widths)):
+                y = p if n in self.raw_parts else \
+                    batch_norm(p, jnp.mean(p, axis=1, keepdims=True), jnp.var(p, axis=1, keepdims=True))
                 out.append(y * scale[:, None, lo:lo + w] + bias[:, None, lo:lo + w])
                 lo += w
             return tuple(out)
+        if self.raw_parts and not self.is_initializing():
+            raise ValueError("an input with raw parts must come in parts (a tuple)")
         shape = (x.shape[0], x.shape[-1])
         scale = self.param("scale", nn.initializers.ones, shape)
         bias = self.param("bias", nn.initializers.zeros, shape)
@@ -181,12 +196,13 @@ class StackedMLP(nn.Module):
     track_running_stats: bool = True
     agent_axis: int = 0
     tanh_out: bool = False
+    raw_parts: tuple = ()
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         if self.agent_axis == 1:
             x = jnp.swapaxes(x, 0, 1)
-        x = AffineBatchNorm(self.track_running_stats, name="input_norm")(x, train)
+        x = AffineBatchNorm(self.track_running_stats, self.raw_parts, name="input_norm")(x, train)
         x = nn.relu(StackedDense(self.hidden_dim, fan_in=self.fan_in, in_mask=self.in_mask, name="fc1")(x))
         x = nn.relu(StackedDense(self.hidden_dim, name="fc2")(x))
         y = StackedDense(self.out_dim, kernel_bound=TANH_HEAD_BOUND if self.tanh_out else None, name="fc3")(x)
@@ -281,7 +297,10 @@ class Networks(NamedTuple):
 
 def make_networks(config, obs_dims: Sequence[int], n_actions: int, centralised: bool,
                   continuous: bool = False) -> Networks:
-    """``n_actions``: the action count ``U`` (continuous: the action size)."""
+    """``n_actions``: the action count ``U`` (continuous: the action size).  The critics' input batch norm
+    leaves the action part unnormalised where ``config.critic_action_norm`` says so
+    (:func:`~maac_jax.continuous.normalises_actions`)."""
+    raw = () if normalises_actions(config, continuous) else (1,)  # critic_parts: (observations, actions)
     dims = tuple(int(d) for d in obs_dims)
     n_agents, width = len(dims), max(dims)
     policy = StackedMLP(config.pol_hidden_dim, n_actions, fan_in=dims, in_mask=input_mask(dims, width), agent_axis=1,
@@ -293,10 +312,10 @@ def make_networks(config, obs_dims: Sequence[int], n_actions: int, centralised: 
         fan_in = np.asarray(dims) + n_actions
         mask = np.concatenate([input_mask(dims, width), np.ones((n_agents, n_actions), np.float32)], axis=1)
     critic = StackedMLP(config.critic_hidden_dim, 1, fan_in=tuple(int(f) for f in fan_in), in_mask=mask,
-                        track_running_stats=False)
+                        track_running_stats=False, raw_parts=raw)
     return Networks(policy=policy, critic=critic,
                     one_policy=StackedMLP(config.pol_hidden_dim, n_actions, tanh_out=continuous),
-                    one_critic=StackedMLP(config.critic_hidden_dim, 1, track_running_stats=False),
+                    one_critic=StackedMLP(config.critic_hidden_dim, 1, track_running_stats=False, raw_parts=raw),
                     centralised=centralised, obs_dims=dims)
 
 

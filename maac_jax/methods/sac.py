@@ -24,7 +24,7 @@ import optax
 from envs_jax.protocol import action_sizes, is_continuous
 from maac_jax.buffer import Batch
 from maac_jax.config import MethodConfig, require
-from maac_jax.continuous import TanhGaussian, gaussian_policies
+from maac_jax.continuous import TanhGaussian, check_action_norm, gaussian_policies
 from maac_jax.methods.base import EVERYTHING, ActorCriticState, Learner
 from maac_jax.networks import ActionMasks, Policies, action_masks, logit_square_mean
 from maac_jax.optim import (global_norm, per_agent_clip, per_agent_norm, soft_update, torch_adam,
@@ -61,6 +61,10 @@ class SACConfig(MethodConfig):
         step on ``alpha_i sg(H_i - target_i)`` per update iteration, ``H_i =
         -mean log pi_i`` of the policy update's draws (brax's alpha loss).
       alpha_lr: that Adam's learning rate (brax's SAC: 3e-4).
+      critic_action_norm: how actions enter the critic: ``batch`` (normalised
+        with the batch's statistics, as the observations: the reference code's
+        rule), ``none`` (as they are; continuous actions only) or ``auto``
+        (``batch`` for discrete actions, ``none`` for continuous ones).
     """
 
     pol_hidden_dim: int = 128
@@ -77,8 +81,11 @@ class SACConfig(MethodConfig):
     baseline_samples: int = 8
     auto_entropy: bool = False
     alpha_lr: float = 3e-4
+    critic_action_norm: str = "auto"
+    absent_means = dict(critic_action_norm="batch")  # saved before the field existed
 
     def validate(self) -> None:
+        check_action_norm(self)
         require(self, ">=1", "pol_hidden_dim", "baseline_samples")
         require(self, ">0", "alpha_lr")
         check_critic_hidden(self)
