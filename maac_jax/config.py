@@ -141,6 +141,12 @@ class MethodConfig:
     def validate(self) -> None:
         """Checks of the method's values (raise ``ValueError`` naming the field)."""
 
+    def ignored_fields(self, continuous: bool) -> dict[str, str]:
+        """The fields this config does not read on an environment with action vectors (``continuous``) or
+        discrete actions, each with why: setting one to other than its default, or sweeping it, is refused
+        (:func:`maac_jax.environment.check_ignored_fields`)."""
+        return {}
+
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)
 

@@ -34,3 +34,20 @@ def check_action_space(config, env) -> None:
     if is_continuous(env) and not method.continuous_actions:
         why = method.discrete_only or "continuous actions are not implemented for it yet"
         raise ValueError(f"method {method.name} cannot train on {config.env} with continuous actions: {why}")
+
+
+def check_ignored_fields(config, env, swept=()) -> None:
+    """A one-line ``ValueError`` when a field ``config``'s method does not read on ``env`` (its
+    :meth:`~maac_jax.config.MethodConfig.ignored_fields`) is given a value other than its default, or is
+    among the ``swept`` fields: such a setting would be accepted and do nothing."""
+    m = config.method
+    ignored = m.ignored_fields(is_continuous(env))
+    for name in swept:
+        if name in ignored:
+            raise ValueError(f"--sweep: {name} is ignored by this configuration ({m.name} on {config.env}): "
+                             f"{ignored[name]}")
+    defaults = type(m)()
+    for name, why in ignored.items():
+        if getattr(m, name) != getattr(defaults, name):
+            raise ValueError(f"{name}={getattr(m, name)!r} is ignored by this configuration ({m.name} on "
+                             f"{config.env}): {why}")

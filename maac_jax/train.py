@@ -38,7 +38,7 @@ from flax import struct
 from envs_jax.protocol import capabilities, is_continuous
 from maac_jax.buffer import BufferState, ReplayBuffer, check_buffer_fits
 from maac_jax.config import TrainConfig
-from maac_jax.environment import check_action_space, make_env
+from maac_jax.environment import check_action_space, check_ignored_fields, make_env
 from maac_jax.methods import Data, Learner, get_method
 from maac_jax.methods.base import zeros_like_shapes
 from maac_jax.methods.sizing import resolve_sizes
@@ -139,6 +139,7 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True,
     """
     env = make_env(config)
     check_action_space(config, env)
+    check_ignored_fields(config, env, sweep_fields)
     config = resolve_sizes(config)
     n_agents, obs_dim = env.n_agents, env.max_obs_dim
     if n_agents < 2:
@@ -151,11 +152,14 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True,
         raise ValueError(f"sweep_fields: {', '.join(refused)} cannot be swept for method {config.method.name} "
                          f"(sweepable: {', '.join(sweepable_fields(type(config.method)))})")
 
-    def learner_of(state) -> Learner:
-        """The learner of ``state``'s setting: in a sweep, built from its traced values."""
+    def learner_for(hypers) -> Learner:
+        """The learner of a setting: in a sweep, built from its (traced) values ``hypers``."""
         if not sweep_fields:
             return learner
-        return spec.build(traced_config(config, state.hypers), env)
+        return spec.build(traced_config(config, hypers), env)
+
+    def learner_of(state) -> Learner:
+        return learner_for(state.hypers)
     missing = {k: v for k, v in environment_needs(env).items() if k not in learner.handles}
     if missing:
         raise ValueError(f"method {config.method.name} cannot run on {config.env}: it does not handle "
@@ -179,7 +183,9 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True,
         hypers = {k: jnp.asarray(hypers[k], jnp.float32) for k in sweep_fields} if sweep_fields else None
         k_learner_a, k_learner_b, k_env, k_run = jax.random.split(key, 4)
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, rollouts), env_params)
-        return TrainState(learner=learner.init(k_learner_a, k_learner_b), buffer=buffer.init(), env_state=env_state,
+        # the setting's own learner: an initial state that reads a swept value (the initial temperature) gets it
+        return TrainState(learner=learner_for(hypers).init(k_learner_a, k_learner_b), buffer=buffer.init(),
+                          env_state=env_state,
                           obs=obs, key=k_run, step=jnp.zeros((), jnp.int32), n_updates=jnp.zeros((), jnp.int32),
                           hypers=hypers, noise=None if learner.noise is None else learner.noise.init(rollouts))
 

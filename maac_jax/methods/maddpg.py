@@ -91,6 +91,14 @@ class DDPGConfig(MethodConfig):
     absent_means = dict(critic_action_norm="batch")  # saved before the field existed
     continuous_actions = True
 
+    def ignored_fields(self, continuous: bool) -> dict[str, str]:
+        if continuous:
+            return {"gumbel_temperature": "continuous actions take the pathwise gradient through tanh, without "
+                                          "Gumbel-Softmax"}
+        why = "the Ornstein-Uhlenbeck noise explores continuous actions; discrete ones explore by sampling"
+        return {name: why for name in ("n_exploration_episodes", "init_noise_scale", "final_noise_scale",
+                                       "shared_noise")}
+
     def validate(self) -> None:
         check_action_norm(self)
         require(self, ">=1", "pol_hidden_dim", "n_exploration_episodes")

@@ -84,6 +84,14 @@ class SACConfig(MethodConfig):
     critic_action_norm: str = "auto"
     absent_means = dict(critic_action_norm="batch")  # saved before the field existed
 
+    def ignored_fields(self, continuous: bool) -> dict[str, str]:
+        out = {}
+        if not self.auto_entropy:
+            out["alpha_lr"] = "auto_entropy is off (the temperature is the fixed 1 / reward_scale)"
+        if not continuous:
+            out["baseline_samples"] = "discrete actions take the exact baseline over each agent's actions"
+        return out
+
     def validate(self) -> None:
         check_action_norm(self)
         require(self, ">=1", "pol_hidden_dim", "baseline_samples")
