@@ -123,6 +123,9 @@ class MethodConfig:
         default is not what those runs did, the value that they did: a saved
         config (``config.json``, a checkpoint's) lacking the field is read with
         it (``critic_action_norm``: ``batch``, the rule before it existed).
+      legacy_values: per field, values of an older type and what they meant
+        (``auto_entropy``, once a bool: ``True`` is ``on``), read so from a
+        saved config or a caller.
     """
 
     name: ClassVar[str] = ""
@@ -133,8 +136,13 @@ class MethodConfig:
     continuous_actions: ClassVar[bool] = False
     discrete_only: ClassVar[str] = ""
     absent_means: ClassVar[dict] = {}
+    legacy_values: ClassVar[dict] = {}
 
     def __post_init__(self):
+        for name, values in self.legacy_values.items():  # a value of an older type: what it meant
+            value = getattr(self, name)
+            if any(value is old for old in values):  # ``is``: True / False, not the equal 1 / 0
+                object.__setattr__(self, name, values[value])
         check_types(self)
         self.validate()
 

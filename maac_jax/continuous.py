@@ -67,7 +67,7 @@ class TanhGaussian:
     ``params [..., A, 2 U]``: ``loc`` (first ``U``) and the raw scale (last ``U``).
     """
 
-    def __init__(self, action_dims: Sequence[int], min_std: float = MIN_STD):
+    def __init__(self, action_dims: Sequence[int], min_std: float = MIN_STD, max_std=None):
         # brax (and, through it, mujoco) is imported only by a run with continuous actions
         from brax.training.distribution import NormalTanhDistribution, TanhBijector
 
@@ -76,25 +76,37 @@ class TanhGaussian:
         self.mask = entry_mask(self.action_dims)
         self.dist = NormalTanhDistribution(event_size=self.size, min_std=min_std)
         self.bijector = TanhBijector()
+        self.min_std, self.max_std = min_std, max_std
 
     @property
     def param_size(self) -> int:
         return self.dist.param_size
 
+    def bounded(self, params):
+        """``params`` with the raw scales clipped so that ``std = softplus(raw) + min_std <= max_std`` (brax's
+        ``create_dist`` then makes the scale; no gradient past the bound, as SAC's clamp of ``log std``).
+        ``max_std`` may be traced (a sweep) and infinite (no bound)."""
+        if self.max_std is None:
+            return params
+        room = jnp.maximum(jnp.asarray(self.max_std, params.dtype) - self.min_std, 1e-6)
+        top = jnp.where(jnp.isinf(room), jnp.inf, room + jnp.log(-jnp.expm1(-room)))  # softplus^-1(room)
+        loc, raw = jnp.split(params, 2, axis=-1)
+        return jnp.concatenate([loc, jnp.minimum(raw, top)], axis=-1)
+
     def loc_std(self, params):
         """``(loc, std)``, each ``[..., A, U]``."""
-        d = self.dist.create_dist(params)
+        d = self.dist.create_dist(self.bounded(params))
         return d.loc, d.scale
 
     def log_prob(self, params, pre_tanh):
         """``log pi(tanh(pre_tanh))`` ``[..., A]``, each agent over its own entries."""
-        d = self.dist.create_dist(params)
+        d = self.dist.create_dist(self.bounded(params))
         per_entry = d.log_prob(pre_tanh) - self.bijector.forward_log_det_jacobian(pre_tanh)
         return jnp.sum(per_entry * jnp.asarray(self.mask, per_entry.dtype), axis=-1)
 
     def sample(self, params, key) -> TanhSample:
         """A reparameterised draw for every leading index and agent, with its log-probability."""
-        u = self.dist.sample_no_postprocessing(params, key)
+        u = self.dist.sample_no_postprocessing(self.bounded(params), key)
         mask = jnp.asarray(self.mask, u.dtype)
         u = u * mask  # padding: u = 0, tanh(0) = 0; excluded from log_prob anyway
         return TanhSample(action=self.dist.postprocess(u) * mask, pre_tanh=u, log_prob=self.log_prob(params, u))
@@ -103,9 +115,9 @@ class TanhGaussian:
         """The greedy action ``tanh(loc)`` (zero padding)."""
         return self.dist.mode(params) * jnp.asarray(self.mask, params.dtype)
 
-    def entropy_target(self) -> np.ndarray:
-        """``[A]``: minus each agent's action size, the SAC paper's target entropy (brax's SAC uses half)."""
-        return -np.asarray(self.action_dims, np.float32)
+    def entropy_target(self, scale=1.0):
+        """``[A]``: ``-scale`` times each agent's action size (the SAC paper's target at 1, brax's SAC's at 0.5)."""
+        return -scale * jnp.asarray(self.action_dims, jnp.float32)
 
 
 def gaussian_policies(obs_dims: Sequence[int], action_dims: Sequence[int], hidden_dim: int = 128) -> Policies:

@@ -276,8 +276,15 @@ def test_a_checkpoint_from_before_a_none_field_was_added_still_restores(tmp_path
     shutil.rmtree(run_dir / "checkpoints")
     checkpoints = Checkpointer(run_dir / "checkpoints")
     older_meta = json.loads(json.dumps({k: v for k, v in meta.items() if k not in ("format_version", "has_buffer")}))
-    for field in ("baseline_samples", "auto_entropy", "alpha_lr"):  # config fields added with these classes' fields
+    older_fields = ("baseline_samples", "auto_entropy", "alpha_lr")  # config fields added with these classes' fields
+    for field in older_fields:
         del older_meta["config"]["method"][field]
+    # the older code wrote its config.json without them too (a field absent there reads as what the run did:
+    # auto_entropy "off", MethodConfig.absent_means)
+    saved = json.loads((run_dir / "config.json").read_text())
+    for field in older_fields:
+        del saved["config"]["method"][field]
+    (run_dir / "config.json").write_text(json.dumps(saved))
     checkpoints.save(9, older, older_meta)
     checkpoints.close()
     saved_tree = json.loads((run_dir / "checkpoints" / "9" / "state" / "_METADATA").read_text())["tree_metadata"]

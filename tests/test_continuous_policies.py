@@ -21,8 +21,9 @@ from maac_jax import continuous as C
 DIMS = (2, 2, 5)  # Rover-Tower-like: two movers, one speaker
 
 
-def loop_log_prob(params, pre_tanh, dims):
-    """float64 transcription: for every index and agent, the sum over its own entries."""
+def loop_log_prob(params, pre_tanh, dims, max_std=math.inf):
+    """float64 transcription: for every index and agent, the sum over its own entries (``std`` capped at
+    ``max_std``)."""
     params, pre_tanh = np.asarray(params, np.float64), np.asarray(pre_tanh, np.float64)
     u_max = max(dims)
     out = np.zeros(params.shape[:-1])
@@ -31,7 +32,7 @@ def loop_log_prob(params, pre_tanh, dims):
             total = 0.0
             for k in range(d):
                 loc, raw = params[idx + (a, k)], params[idx + (a, u_max + k)]
-                std = math.log1p(math.exp(raw)) + 1e-3
+                std = min(math.log1p(math.exp(raw)) + 1e-3, max_std)
                 u = pre_tanh[idx + (a, k)]
                 log_n = -0.5 * ((u - loc) / std) ** 2 - math.log(std) - 0.5 * math.log(2 * math.pi)
                 total += log_n - math.log(1.0 - math.tanh(u) ** 2)
@@ -60,6 +61,24 @@ def test_sample_shapes_padding_and_log_prob_against_the_transcription():
     # padded entries never matter
     noisy = jnp.where(jnp.asarray(C.entry_mask(DIMS)) > 0, u, 99.0)
     np.testing.assert_allclose(dist.log_prob(params, noisy), dist.log_prob(params, u), rtol=0, atol=0)
+
+
+def test_the_standard_deviation_is_capped_at_max_std():
+    """``std = min(softplus(raw) + 1e-3, max_std)``: the draws' spread, the log-density (the transcription with
+    the cap) and no gradient to a raw scale past the cap; below it, nothing changes."""
+    dist, free = C.TanhGaussian(DIMS, max_std=0.8), C.TanhGaussian(DIMS)
+    params = 1.5 * jax.random.normal(jax.random.PRNGKey(0), (4, 3, 10))
+    _, std = dist.loc_std(params)
+    _, std_free = free.loc_std(params)
+    np.testing.assert_allclose(std, np.minimum(np.asarray(std_free), 0.8), rtol=1e-5)
+    assert np.any(np.asarray(std_free) > 0.8) and np.any(np.asarray(std_free) < 0.8)
+    s = dist.sample(params, jax.random.PRNGKey(1))
+    np.testing.assert_allclose(s.log_prob, loop_log_prob(params, s.pre_tanh, DIMS, max_std=0.8), rtol=1e-5,
+                               atol=1e-5)
+    grad = np.asarray(jax.grad(lambda p: jnp.sum(dist.sample(p, jax.random.PRNGKey(1)).log_prob))(params))
+    capped = np.asarray(std_free) > 0.8  # [4, 3, 5]: the raw-scale entries are the last 5
+    assert np.all(grad[..., 5:][capped] == 0) and np.any(grad[..., 5:][~capped] != 0)
+    np.testing.assert_array_equal(C.TanhGaussian(DIMS, max_std=np.inf).loc_std(params)[1], std_free)
 
 
 @pytest.mark.parametrize("loc,raw", [(0.0, 0.0), (1.2, -1.0), (-0.7, 0.8)])

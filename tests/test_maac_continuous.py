@@ -288,24 +288,39 @@ def test_a_temperature_of_one_over_the_reward_scale_is_the_fixed_one():
             assert not np.allclose(float(a[0]), float(c[0]))
 
 
-def test_auto_entropy_moves_log_alpha_by_adams_first_step_towards_the_target():
-    """With ``auto_entropy`` the temperature starts at ``1 / reward_scale`` and the first update iteration
-    moves ``log alpha_i`` by Adam's first step, ``-alpha_lr * sign(H_i - target_i)`` (target
-    ``-action_dims[i]``), here down: the policies' entropy is above ``-2``; a discrete task refuses it."""
+@pytest.mark.parametrize("env_kwargs, settings, target", [
+    ({"continuous": True}, {}, -0.5 * 2),  # the default for continuous actions: brax's SAC conventions
+    ({"continuous": True}, dict(auto_entropy="on", init_alpha=0.02, target_entropy_scale=1.0), -1.0 * 2),
+    ({}, dict(auto_entropy="on", init_alpha=0.05, target_entropy_fraction=0.9), 0.9 * np.log(5)),  # discrete
+])
+def test_auto_entropy_moves_log_alpha_by_adams_first_step_towards_the_target(env_kwargs, settings, target):
+    """The learned temperature starts at ``init_alpha`` (brax's SAC: 1) and the first update iteration moves
+    ``log alpha_i`` by Adam's first step, ``-alpha_lr * sign(H_i - target_i)``; the target is ``-scale x
+    action_dims[i]`` (continuous: brax's 0.5 by default, the SAC paper's 1) or ``fraction x log`` of the
+    agent's actions (discrete, Cooperative Navigation's 5)."""
     from maac_jax.methods import get_method
     from maac_jax.train import make_train
 
     config = get_method("maac").make_config(
-        env="coop_nav", env_kwargs={"continuous": True}, n_rollouts=2, episode_length=5, pol_hidden_dim=8,
+        env="coop_nav", env_kwargs=env_kwargs, n_rollouts=2, episode_length=5, pol_hidden_dim=8,
         critic_hidden_dim=8, attend_heads=2, batch_size=8, buffer_size=100, steps_per_update=10, num_updates=1,
-        auto_entropy=True, alpha_lr=0.01, reward_scale=50.0)
+        alpha_lr=0.01, **settings)
     trainer = make_train(config)
     state0 = trainer.init(jax.random.PRNGKey(0))
-    np.testing.assert_allclose(np.exp(state0.learner.temperature["log_alpha"]), 1 / 50.0, rtol=1e-6)
+    init_alpha = settings.get("init_alpha", 1.0)
+    np.testing.assert_allclose(np.exp(state0.learner.temperature["log_alpha"]), init_alpha, rtol=1e-6)
     _, m = jax.jit(trainer.run, static_argnums=2)(state0, 0, 1)  # 10 steps x 2 rollouts: one iteration, at t=10
     assert int(m["updates_in_batch"][0]) == 1 and "temperature" in trainer.metric_names
-    entropy = np.asarray(m["entropy"][0])
-    assert np.all(entropy > -2.0)
-    np.testing.assert_allclose(np.log(np.asarray(m["temperature"][0])), np.log(1 / 50.0) - 0.01, rtol=1e-5)
-    with pytest.raises(ValueError, match="auto_entropy .* needs continuous actions"):
-        make_train(get_method("maac").make_config(env="coop_nav", auto_entropy=True, n_rollouts=2))
+    direction = np.sign(np.asarray(m["entropy"][0]) - target)
+    assert np.all(direction != 0)
+    np.testing.assert_allclose(np.log(np.asarray(m["temperature"][0])), np.log(init_alpha) - 0.01 * direction,
+                               rtol=1e-5)
+
+
+def test_discrete_actions_keep_the_fixed_temperature_by_default():
+    from maac_jax.methods import get_method
+    from maac_jax.train import make_train
+
+    trainer = make_train(get_method("maac").make_config(env="coop_nav", n_rollouts=2, episode_length=5))
+    assert trainer.init(jax.random.PRNGKey(0)).learner.temperature is None
+    assert "temperature" not in trainer.metric_names

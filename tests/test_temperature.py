@@ -1,12 +1,13 @@
 """The entropy temperature in sweeps, and settings that a configuration would ignore.
 
-- A sweep member's initial state is built from its own setting: with ``auto_entropy`` the learned temperature
-  starts at the member's ``1 / reward_scale`` (it started at the base config's for every member before, so two
-  settings could end bit-identical and a member was not its separate run).  Each member of a two-setting
+- A sweep member's initial state is built from its own setting: the learned temperature starts at the member's
+  ``init_alpha`` (it started at the base config's for every member before, so two settings could end
+  bit-identical and a member was not its separate run).  Each member of a two-setting
   sweep with auto-entropy equals the separate run of its setting (rows and every array, to 1e-5).
 - A field the configuration does not read on the environment (``alpha_lr`` without auto-entropy,
-  ``gumbel_temperature`` with continuous actions, the OU noise's settings with discrete ones, the continuous
-  baseline's ``baseline_samples`` with discrete ones) is refused in one line naming why, swept or given.
+  ``reward_scale`` with it, ``gumbel_temperature`` with continuous actions, the OU noise's settings, the
+  continuous baseline's ``baseline_samples`` and ``max_std`` with discrete ones) is refused in one line naming
+  why, swept or given.
 """
 from __future__ import annotations
 
@@ -30,14 +31,15 @@ def options(**kw) -> RunOptions:
 
 
 def test_a_sweep_with_auto_entropy_starts_each_member_at_its_own_temperature_and_equals_its_separate_runs(tmp_path):
-    config = get_method("maac").make_config(**TINY, auto_entropy=True, attend_heads=2)
-    sweep = Sweep(("reward_scale", "alpha_lr"), ((100.0, 3e-4), (10.0, 3e-3)))
+    """Continuous actions (the temperature learned by default): a sweep of ``init_alpha`` and ``alpha_lr``."""
+    config = get_method("maac").make_config(**TINY, attend_heads=2)  # continuous: the temperature is learned
+    sweep = Sweep(("init_alpha", "alpha_lr"), ((1.0, 3e-4), (0.01, 3e-3)))
     trainer = make_train(config, n_seeds=2, sweep_fields=sweep.fields)
     hypers = {f: np.float32([s[i] for s in sweep.settings]) for i, f in enumerate(sweep.fields)}
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     start = jax.vmap(trainer.init)(keys, hypers)
     np.testing.assert_allclose(np.asarray(start.learner.temperature["log_alpha"]),
-                               -np.log([[100.0] * 3, [10.0] * 3]), rtol=1e-6)
+                               np.log([[1.0] * 3, [0.01] * 3]), rtol=1e-6, atol=1e-7)
 
     whole = Run.create(config, options(), tmp_path / "sweep", sweep=sweep)
     whole.train()
@@ -60,7 +62,10 @@ def test_a_sweep_with_auto_entropy_starts_each_member_at_its_own_temperature_and
 
 
 @pytest.mark.parametrize("method, env_kwargs, field, value, why", [
-    ("maac", {"continuous": True}, "alpha_lr", 1e-3, "auto_entropy is off"),
+    ("maac", {}, "alpha_lr", 1e-3, "auto_entropy is auto here"),
+    ("maac", {"continuous": True}, "reward_scale", 10.0, "the temperature is learned"),
+    ("maac", {"continuous": True}, "target_entropy_fraction", 0.2, "discrete actions' target entropy"),
+    ("maac", {}, "max_std", 2.0, "bounds the squashed Gaussian"),
     ("maac", {}, "baseline_samples", 4, "discrete actions take the exact baseline"),
     ("maddpg", {"continuous": True}, "gumbel_temperature", 0.5, "pathwise gradient through tanh"),
     ("maddpg", {}, "init_noise_scale", 0.1, "Ornstein-Uhlenbeck noise explores continuous actions"),
@@ -77,7 +82,8 @@ def test_a_setting_the_configuration_ignores_is_refused_in_one_line(method, env_
     make_train(config.replace(method=config.method.replace(**{field: type(config.method)().__getattribute__(field)})))
 
 
-@pytest.mark.parametrize("method, env_kwargs, field", [("maac", {"continuous": True}, "alpha_lr"),
+@pytest.mark.parametrize("method, env_kwargs, field", [("maac", {}, "alpha_lr"),
+                                                       ("maac", {"continuous": True}, "reward_scale"),
                                                        ("maddpg", {}, "final_noise_scale"),
                                                        ("maddpg", {"continuous": True}, "gumbel_temperature")])
 def test_sweeping_a_field_the_configuration_ignores_is_refused_before_anything_is_written(method, env_kwargs, field,

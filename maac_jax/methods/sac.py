@@ -54,13 +54,26 @@ class SACConfig(MethodConfig):
         per transition to estimate the baseline ``b_i = E_{a_i' ~ pi_i}
         Q_i(o, (a_i', a_-i))`` (an unbiased estimate for any ``K``; see
         :func:`make_continuous_losses` for the measured choice).
-      auto_entropy: continuous actions: learn each agent's temperature
-        ``alpha_i`` (in place of the fixed ``1 / reward_scale``, from which it
-        starts) towards the target entropy ``-action_dims[i]`` (the SAC
-        paper's; brax's SAC uses half of it): ``log alpha_i`` takes an Adam
-        step on ``alpha_i sg(H_i - target_i)`` per update iteration, ``H_i =
-        -mean log pi_i`` of the policy update's draws (brax's alpha loss).
+      auto_entropy: learn each agent's temperature ``alpha_i`` (in place of
+        the fixed ``1 / reward_scale``): ``on``, ``off``, or ``auto`` (on for
+        continuous actions, brax's SAC convention; off for discrete ones, the
+        paper's fixed temperature).  ``log alpha_i`` starts at ``log
+        init_alpha`` and takes an Adam step (``alpha_lr``) per update iteration
+        on brax's alpha loss ``alpha_i sg(H_i - target_i)``, ``H_i`` the
+        policy's entropy in the policy update (continuous: ``-mean log pi_i``
+        of its draws; discrete: the exact entropy, mean over the batch).
+      init_alpha: the temperature the tuning starts at (brax's SAC: 1).
       alpha_lr: that Adam's learning rate (brax's SAC: 3e-4).
+      target_entropy_scale: continuous actions: the target entropy is
+        ``-target_entropy_scale * action_dims[i]`` (brax's SAC: 0.5; the SAC
+        paper's: 1).
+      target_entropy_fraction: discrete actions: the target entropy is this
+        fraction of ``log`` of the agent's available actions (mean over the
+        batch where they change from state to state).
+      max_std: continuous actions: the upper bound on the squashed Gaussian's
+        pre-tanh standard deviation (``std = min(softplus(raw) + 1e-3,
+        max_std)``; a wider Gaussian only piles its mass at the action
+        bounds, ``tanh(N(0, 1))`` already spreads over ``(-1, 1)``).
       critic_action_norm: how actions enter the critic: ``batch`` (normalised
         with the batch's statistics, as the observations: the reference code's
         rule), ``none`` (as they are; continuous actions only) or ``auto``
@@ -79,23 +92,49 @@ class SACConfig(MethodConfig):
     critic_clip_per_agent: float = 10.0
     policy_clip: float = 0.5
     baseline_samples: int = 8
-    auto_entropy: bool = False
+    auto_entropy: str = "auto"
+    init_alpha: float = 1.0
     alpha_lr: float = 3e-4
+    target_entropy_scale: float = 0.5
+    target_entropy_fraction: float = 0.5
+    max_std: float = 1.0
     critic_action_norm: str = "auto"
-    absent_means = dict(critic_action_norm="batch")  # saved before the field existed
+    # saved before these existed (or while auto_entropy was a bool): what those runs did
+    absent_means = dict(critic_action_norm="batch", auto_entropy="off", max_std=float("inf"))
+    legacy_values = dict(auto_entropy={True: "on", False: "off"})
+
+    def tunes_temperature(self, continuous: bool) -> bool:
+        """Whether the temperature is learned on an environment with (``continuous``) or without action vectors."""
+        return self.auto_entropy == "on" or (self.auto_entropy == "auto" and continuous)
 
     def ignored_fields(self, continuous: bool) -> dict[str, str]:
         out = {}
-        if not self.auto_entropy:
-            out["alpha_lr"] = "auto_entropy is off (the temperature is the fixed 1 / reward_scale)"
-        if not continuous:
+        if self.tunes_temperature(continuous):
+            out["reward_scale"] = (f"the temperature is learned (auto_entropy {self.auto_entropy}), starting at "
+                                   f"init_alpha; auto_entropy off gives the fixed 1 / reward_scale")
+        else:
+            why = f"auto_entropy is {self.auto_entropy} here (the temperature is the fixed 1 / reward_scale)"
+            out.update(dict.fromkeys(("init_alpha", "alpha_lr", "target_entropy_scale", "target_entropy_fraction"),
+                                     why))
+        if continuous:
+            out["target_entropy_fraction"] = "it sets discrete actions' target entropy (continuous: " \
+                                             "target_entropy_scale)"
+        else:
+            why = "discrete actions"
             out["baseline_samples"] = "discrete actions take the exact baseline over each agent's actions"
+            out["target_entropy_scale"] = f"it sets continuous actions' target entropy ({why}: " \
+                                          f"target_entropy_fraction)"
+            out["max_std"] = f"it bounds the squashed Gaussian of continuous actions ({why})"
         return out
 
     def validate(self) -> None:
         check_action_norm(self)
+        if self.auto_entropy not in ("auto", "on", "off"):
+            raise ValueError(f"auto_entropy must be auto, on or off, got {self.auto_entropy!r}")
         require(self, ">=1", "pol_hidden_dim", "baseline_samples")
-        require(self, ">0", "alpha_lr")
+        require(self, ">0", "alpha_lr", "init_alpha", "max_std")
+        require(self, ">=0", "target_entropy_scale")
+        require(self, "[0,1]", "target_entropy_fraction")
         check_critic_hidden(self)
         require(self, ">0", "pi_lr", "q_lr", "reward_scale", "critic_clip_per_agent", "policy_clip")
         require(self, ">=0", "critic_weight_decay", "policy_reg")
@@ -156,18 +195,23 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
     regulariser = regulariser or (lambda aux: 0.0)
     critic_metrics = critic_metrics or (lambda aux: {})
 
-    def critic_loss(critic_params, target_critic_params, target_policy_vars, batch: Batch, key):
+    def critic_loss(critic_params, target_critic_params, target_policy_vars, batch: Batch, key, temperature=None):
+        """``temperature`` ``[A]``: the learned ``alpha`` (``auto_entropy``); ``None``: ``1 / reward_scale``."""
         # Target policies and target critic run in training mode in the
         # reference: their batch norms use the statistics of this batch.
         next_logits, _ = policy.apply(target_policy_vars, batch.next_obs, train=True, mutable=["batch_stats"])
         next_logits = masks.apply(next_logits, batch.next_avail)
         next_actions, next_log_pi, _ = sample_actions(key, next_logits)
         next_q, _, _ = critic.apply({"params": target_critic_params}, batch.next_obs, next_actions)
+        if temperature is None:  # the reference's form, divided by the reward scale
+            entropy_term = next_log_pi / cfg.reward_scale
+        else:
+            entropy_term = temperature * next_log_pi
         if batch.terminal is None:
-            target = batch.reward + cfg.gamma * next_q - next_log_pi / cfg.reward_scale
+            target = batch.reward + cfg.gamma * next_q - entropy_term
         else:
             live = 1.0 - batch.terminal[:, None]
-            target = batch.reward + live * (cfg.gamma * next_q - next_log_pi / cfg.reward_scale)
+            target = batch.reward + live * (cfg.gamma * next_q - entropy_term)
         target = jax.lax.stop_gradient(target)
         q, _, aux = critic.apply({"params": critic_params}, batch.obs, batch.action)
         mse = jnp.mean(jnp.square(q - target), axis=0)  # [A]
@@ -175,7 +219,7 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
         metrics = dict(critic_loss=loss, critic_mse=mse, **critic_metrics(aux))
         return loss, metrics
 
-    def policy_loss(policy_params, policy_stats, critic_params, obs, key, avail=None):
+    def policy_loss(policy_params, policy_stats, critic_params, obs, key, avail=None, temperature=None):
         raw, updates = policy.apply(
             {"params": policy_params, "batch_stats": policy_stats}, obs, train=True, mutable=["batch_stats"]
         )
@@ -185,7 +229,8 @@ def make_losses(policy: Policies, critic, cfg: LossConfig, regulariser=None, cri
         q, all_q, _ = critic.apply({"params": jax.lax.stop_gradient(critic_params)}, obs, actions)
         baseline = jnp.sum(all_q * probs, axis=-1)  # multi-agent advantage baseline b
         advantage = q - baseline
-        signal = jax.lax.stop_gradient(log_pi / cfg.reward_scale - advantage)
+        entropy_term = log_pi / cfg.reward_scale if temperature is None else temperature * log_pi
+        signal = jax.lax.stop_gradient(entropy_term - advantage)
         per_agent = jnp.mean(log_pi * signal, axis=0) + cfg.policy_reg * logit_square_mean(raw, masks.counts, (0, 2))
         entropy = -jnp.mean(jnp.sum(log_probs * probs, axis=-1), axis=0)
         metrics = dict(policy_loss=per_agent, entropy=entropy)
@@ -311,7 +356,7 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
     critic = critic_parts.module
     if continuous:
         masks = NO_MASKS
-        dist = TanhGaussian(env.action_dims)
+        dist = TanhGaussian(env.action_dims, max_std=m.max_std)
         policy = gaussian_policies(obs_dims=tuple(env.obs_dims), action_dims=tuple(env.action_dims),
                                   hidden_dim=m.pol_hidden_dim)
         critic_loss, policy_loss = make_continuous_losses(
@@ -326,20 +371,29 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         dummy_actions = jnp.zeros((2, n_agents), jnp.int32)
     critic_tx = critic_optimizer(m, n_agents)
     policy_tx = policy_optimizer(m)
-    auto = bool(m.auto_entropy)
-    if auto and not continuous:
-        raise ValueError(f"auto_entropy tunes the temperature of squashed-Gaussian policies: it needs continuous "
-                         f"actions, and {config.env} has discrete ones (its temperature is 1 / reward_scale)")
+    auto = m.tunes_temperature(continuous)
     alpha_tx = optax.adam(m.alpha_lr) if auto else None
-    target_entropy = jnp.asarray(dist.entropy_target()) if auto else None
+
+    def target_entropy(avail):
+        """``[A]``: continuous, ``-target_entropy_scale * action_dims``; discrete, ``target_entropy_fraction``
+        times ``log`` of each agent's available actions (its count, or the batch's mean where they change)."""
+        if continuous:
+            return dist.entropy_target(m.target_entropy_scale)
+        mask = masks.of(avail)
+        if mask is None:
+            return m.target_entropy_fraction * jnp.log(jnp.full((n_agents,), float(n_actions)))
+        counts = jnp.sum(jnp.asarray(mask, jnp.float32), axis=-1)  # [..., A]
+        log_counts = jnp.log(jnp.maximum(counts, 1.0))
+        return m.target_entropy_fraction * (log_counts.reshape(-1, n_agents).mean(axis=0) if counts.ndim > 1
+                                            else log_counts)
 
     def init(k_pol, k_crit) -> ActorCriticState:
         dummy_obs = jnp.zeros((2, n_agents, obs_dim))
         pvars = policy.init(k_pol, dummy_obs, train=False)
         cparams = critic.init(k_crit, dummy_obs, dummy_actions)["params"]
         temperature = None
-        if auto:  # alpha starts at the fixed temperature 1 / reward_scale
-            log_alpha = jnp.full((n_agents,), -jnp.log(jnp.asarray(m.reward_scale, jnp.float32)))
+        if auto:  # alpha starts at init_alpha (brax's SAC: 1)
+            log_alpha = jnp.full((n_agents,), jnp.log(jnp.asarray(m.init_alpha, jnp.float32)))
             temperature = dict(log_alpha=log_alpha, opt=alpha_tx.init(log_alpha))
         return ActorCriticState(policy_params=pvars["params"], policy_stats=pvars["batch_stats"],
                         target_policy_params=pvars["params"], target_policy_stats=pvars["batch_stats"],
@@ -391,7 +445,7 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         metrics.update({name: cmet[name] for name in critic_parts.metric_names})
         if auto:  # brax's alpha loss alpha * sg(H - target): its gradient in log alpha is alpha (H - target)
             log_alpha, alpha_opt = state.temperature["log_alpha"], state.temperature["opt"]
-            grad = jnp.exp(log_alpha) * (pmet["entropy"] - target_entropy)
+            grad = jnp.exp(log_alpha) * (pmet["entropy"] - target_entropy(batch.avail))
             upd, alpha_opt = alpha_tx.update(grad, alpha_opt, log_alpha)
             log_alpha = optax.apply_updates(log_alpha, upd)
             state = state.replace(temperature=dict(log_alpha=log_alpha, opt=alpha_opt))
