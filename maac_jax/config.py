@@ -149,6 +149,12 @@ class MethodConfig:
     def validate(self) -> None:
         """Checks of the method's values (raise ``ValueError`` naming the field)."""
 
+    @classmethod
+    def upgraded(cls, saved: dict) -> dict:
+        """A saved config's method fields (without ``name``) as today's fields that run what it ran:
+        :attr:`absent_means` for the fields it lacks."""
+        return {**cls.absent_means, **saved}
+
     def ignored_fields(self, continuous: bool) -> dict[str, str]:
         """The fields this config does not read on an environment with action vectors (``continuous``) or
         discrete actions, each with why: setting one to other than its default, or sweeping it, is refused
@@ -275,7 +281,7 @@ class TrainConfig:
         unknown = set(method) - set(mcls.field_names())
         if unknown:
             raise ValueError(f"unknown {mcls.name} config fields: {', '.join(sorted(unknown))}")
-        d["method"] = mcls(**{**mcls.absent_means, **method})
+        d["method"] = mcls(**mcls.upgraded(method))
         if "env_kwargs" in d:
             d["env_kwargs"] = tuple(sorted(dict(d["env_kwargs"]).items()))
         return cls(**d)

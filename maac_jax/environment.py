@@ -47,7 +47,7 @@ def check_ignored_fields(config, env, swept=()) -> None:
             raise ValueError(f"--sweep: {name} is ignored by this configuration ({m.name} on {config.env}): "
                              f"{ignored[name]}")
     defaults = type(m)()
-    for name, why in ignored.items():
-        if getattr(m, name) != getattr(defaults, name):
+    for name, why in ignored.items():  # a saved config's value for a field it lacked is no choice either
+        if getattr(m, name) not in (getattr(defaults, name), type(m).absent_means.get(name, getattr(defaults, name))):
             raise ValueError(f"{name}={getattr(m, name)!r} is ignored by this configuration ({m.name} on "
                              f"{config.env}): {why}")

@@ -95,3 +95,27 @@ def test_sweeping_a_field_the_configuration_ignores_is_refused_before_anything_i
     msg = str(e.value)
     assert msg.startswith(f"--sweep: {field} is ignored by this configuration ({method} on coop_nav): ")
     assert "\n" not in msg and not (tmp_path / "run").exists()
+
+
+def test_configs_saved_before_the_temperature_settings_read_as_what_they_ran():
+    """Saved before ``init_alpha``, ``max_std`` and the three-valued ``auto_entropy``: a bool ``auto_entropy``
+    reads as on/off, a learned temperature starts where it did (``1 / reward_scale``), the pre-tanh std is not
+    capped, and such a config (a discrete one too) still builds: the values it lacked are not choices."""
+    from maac_jax.methods import config_from_dict
+
+    for env_kwargs, auto in (({"continuous": True}, True), ({"continuous": True}, False), ({}, False)):
+        config = get_method("maac").make_config(env="coop_nav", env_kwargs=env_kwargs, n_rollouts=2,
+                                                episode_length=5)
+        saved = config.to_dict()
+        for field in ("init_alpha", "target_entropy_scale", "target_entropy_fraction", "max_std",
+                      "critic_action_norm"):
+            del saved["method"][field]
+        saved["method"].update(auto_entropy=auto, reward_scale=20.0)
+        old = config_from_dict(saved).method
+        assert old.auto_entropy == ("on" if auto else "off") and old.max_std == float("inf")
+        assert old.critic_action_norm == "batch"
+        if auto:
+            assert old.init_alpha == 1 / 20.0 and old.reward_scale == 100.0
+        else:
+            assert old.init_alpha == 1.0 and old.reward_scale == 20.0
+        make_train(config_from_dict(saved))

@@ -103,6 +103,17 @@ class SACConfig(MethodConfig):
     absent_means = dict(critic_action_norm="batch", auto_entropy="off", max_std=float("inf"))
     legacy_values = dict(auto_entropy={True: "on", False: "off"})
 
+    @classmethod
+    def upgraded(cls, saved: dict) -> dict:
+        """Before ``init_alpha`` existed a learned temperature started at ``1 / reward_scale`` (and the reward
+        scale did nothing else): such a config reads with that ``init_alpha`` and the default reward scale,
+        which a learned temperature ignores."""
+        out = super().upgraded(saved)
+        if "init_alpha" not in saved and out.get("auto_entropy") in (True, "on"):
+            out["init_alpha"] = 1.0 / float(out.get("reward_scale", cls.reward_scale))
+            out["reward_scale"] = cls.reward_scale
+        return out
+
     def tunes_temperature(self, continuous: bool) -> bool:
         """Whether the temperature is learned on an environment with (``continuous``) or without action vectors."""
         return self.auto_entropy == "on" or (self.auto_entropy == "auto" and continuous)
