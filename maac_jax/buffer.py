@@ -320,8 +320,10 @@ class ReplayBuffer:
         var = jnp.maximum(st.s2 / n - jnp.square(m1), 0.0)
         return st.shift + m1, jnp.sqrt(var)
 
-    def sample(self, state: BufferState, key: jax.Array, t, batch_size: int, normalize: bool = True, start=0):
-        """Uniform sample with replacement of ``batch_size`` transitions.
+    def sample(self, state: BufferState, key: jax.Array, t, batch_size: int, normalize: bool = True, start=0,
+               shift: bool = True):
+        """Uniform sample with replacement of ``batch_size`` transitions; with ``normalize`` the rewards are
+        ``(r - mean) / std`` over the buffer's rewards per agent, or ``r / std`` without ``shift``.
 
         Returns a :class:`~maac_jax.losses.Batch` with leading axis ``B``.
         """
@@ -337,7 +339,7 @@ class ReplayBuffer:
         reward = state.reward[slot, row]
         if normalize:
             mean, std = self.reward_mean_std(state, t, start)
-            reward = (reward - mean) / jnp.where(std > 0, std, 1.0)
+            reward = ((reward - mean) if shift else reward) / jnp.where(std > 0, std, 1.0)
         return Batch(obs=obs, action=self._actions(state.action[slot, row]), reward=reward, next_obs=next_obs,
                      **self._extras(state, (slot, row)))
 

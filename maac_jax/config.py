@@ -196,6 +196,10 @@ class TrainConfig:
       num_updates: the method's update iterations per round.
       batch_size: transitions per update iteration.
       normalize_rewards: standardise sampled rewards by buffer statistics.
+      reward_shift: with ``normalize_rewards``, subtract the buffer's mean
+        reward before dividing by its standard deviation (the reference's
+        rule); off, the rewards are only divided, so they keep their sign
+        and an episode that ends early forfeits what living would have paid.
       seed: base random seed.
     """
 
@@ -210,6 +214,7 @@ class TrainConfig:
     num_updates: int = 4
     batch_size: int = 1024
     normalize_rewards: bool = True
+    reward_shift: bool = True
     seed: int = 0
 
     def __post_init__(self):
@@ -231,6 +236,8 @@ class TrainConfig:
                 f"method {method.name} does not use {', '.join(changed)} "
                 f"(set to {', '.join(repr(getattr(self, n)) for n in changed)}; "
                 f"its value must stay {', '.join(repr(self.shared_default(n)) for n in changed)})")
+        if not self.normalize_rewards and not self.reward_shift and "reward_shift" not in method.ignored_shared:
+            raise ValueError("reward_shift is ignored without normalize_rewards (the rewards are used as they are)")
         if self.buffer_dtype not in BUFFER_DTYPES:
             raise ValueError(f"buffer_dtype must be one of {', '.join(BUFFER_DTYPES)}, got {self.buffer_dtype!r}")
         if self.buffer_size < 2 * self.n_rollouts:

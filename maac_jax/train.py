@@ -191,7 +191,7 @@ def make_train(config: TrainConfig, n_seeds: int = 1, check_memory: bool = True,
 
     def update_iteration(state: TrainState, step_index, key, buffer_start=0):
         """One of the method's update iterations on the buffer as of environment step ``step_index``."""
-        data = Data(buffer, state.buffer, step_index, buffer_start, config.normalize_rewards)
+        data = Data(buffer, state.buffer, step_index, buffer_start, config.normalize_rewards, config.reward_shift)
         learner_state, metrics = learner_of(state).update_iteration(state.learner, data, key)
         return state.replace(learner=learner_state, n_updates=state.n_updates + 1), metrics
 

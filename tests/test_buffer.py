@@ -95,6 +95,19 @@ def test_normalised_rewards():
     batch = buf.sample(state, jax.random.PRNGKey(1), 13, 64, True)
     raw = buf.sample(state, jax.random.PRNGKey(1), 13, 64, False)
     np.testing.assert_allclose(batch.reward, (raw.reward - held.mean(0)) / held.std(0), rtol=1e-4, atol=1e-4)
+    scaled = buf.sample(state, jax.random.PRNGKey(1), 13, 64, True, shift=False)  # scaled only: signs kept
+    np.testing.assert_allclose(scaled.reward, raw.reward / held.std(0), rtol=1e-5)
+    assert np.array_equal(np.sign(scaled.reward), np.sign(raw.reward))
+
+
+def test_reward_shift_is_refused_where_nothing_reads_it():
+    from maac_jax.methods import get_method
+
+    with pytest.raises(ValueError, match="^reward_shift is ignored without normalize_rewards"):
+        get_method("maac").make_config(env="rover_tower", normalize_rewards=False, reward_shift=False)
+    with pytest.raises(ValueError, match="method coma does not use reward_shift"):
+        get_method("coma").make_config(env="rover_tower", reward_shift=False)
+    assert get_method("maddpg").make_config(env="rover_tower", reward_shift=False).reward_shift is False
 
 
 def test_statistics_stay_accurate_over_many_wraps():
@@ -155,3 +168,24 @@ def test_continuous_action_vectors_are_stored_and_sampled_as_they_are():
     assert buf.resized(20).action_size == u
     with pytest.raises(ValueError, match="no available-action masks"):
         ReplayBuffer(10, R, A, D, T, action_size=u, n_avail=5)
+
+
+def test_the_trainer_samples_with_the_configured_reward_shift():
+    """The same tiny run with and without ``reward_shift``: identical until the first update, then the critic
+    losses part (the targets' rewards differ by the buffer's mean over its std)."""
+    from maac_jax import make_train
+    from maac_jax.methods import get_method
+
+    def losses(shift):
+        config = get_method("maddpg").make_config(env="rover_tower", env_kwargs={"n_pairs": 2, "n_landmarks": 3},
+                                                  n_rollouts=3, episode_length=5, buffer_size=120, batch_size=16,
+                                                  steps_per_update=6, num_updates=2, pol_hidden_dim=8,
+                                                  critic_hidden_dim=8, reward_shift=shift)
+        trainer = make_train(config)
+        _, metrics = jax.jit(trainer.run, static_argnums=2)(trainer.init(jax.random.PRNGKey(0)), 0, 3)
+        return np.asarray(metrics["critic_loss"]), np.asarray(metrics["episode_return"])
+
+    (loss_shift, ret_shift), (loss_scale, ret_scale) = losses(True), losses(False)
+    np.testing.assert_array_equal(ret_shift[:2], ret_scale[:2])  # no update changed the acting yet
+    updated = ~np.isnan(loss_shift)
+    assert updated.any() and np.all(np.abs(loss_shift[updated] - loss_scale[updated]) > 1e-6)

@@ -37,14 +37,15 @@ class Data:
     :meth:`sample` (off-policy) or :meth:`last_steps` (on-policy).
     """
 
-    def __init__(self, buffer, buffer_state, step_index, start, normalize_rewards: bool):
+    def __init__(self, buffer, buffer_state, step_index, start, normalize_rewards: bool, reward_shift: bool = True):
         self.buffer, self.state, self.step_index, self.start = buffer, buffer_state, step_index, start
-        self.normalize_rewards = normalize_rewards
+        self.normalize_rewards, self.reward_shift = normalize_rewards, reward_shift
 
     def sample(self, key: jax.Array, batch_size: int):
         """A uniform :class:`~maac_jax.buffer.Batch` of ``batch_size`` transitions (rewards standardised
-        by the buffer's statistics when the config says so)."""
-        return self.buffer.sample(self.state, key, self.step_index, batch_size, self.normalize_rewards, self.start)
+        by the buffer's statistics when the config says so, or only scaled without ``reward_shift``)."""
+        return self.buffer.sample(self.state, key, self.step_index, batch_size, self.normalize_rewards, self.start,
+                                  shift=self.reward_shift)
 
     def last_steps(self, n: int):
         """The last ``n`` steps of all rollouts in time order: a Batch with leading axes ``[n, R]``

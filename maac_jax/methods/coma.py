@@ -56,7 +56,7 @@ class COMAConfig(MethodConfig):
 
     name = "coma"
     ignored_shared = frozenset({"buffer_size", "buffer_dtype", "batch_size", "steps_per_update",
-                                "normalize_rewards"})
+                                "normalize_rewards", "reward_shift"})
     shared_defaults = dict(num_updates=1)
     auto_critic_hidden = True
     discrete_only = COUNTERFACTUAL_NEEDS_DISCRETE
