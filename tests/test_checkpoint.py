@@ -204,8 +204,8 @@ def test_resume_without_saved_buffer_refills_it(tmp_path, monkeypatch):
     trainer = resumed.trainer
     real_sample, seen = trainer.buffer.sample, []
 
-    def recording_sample(state, key, k, batch_size, normalize=True, start=0):
-        batch = real_sample(state, key, k, batch_size, normalize, start)
+    def recording_sample(state, key, k, batch_size, normalize=True, start=0, shift=True):
+        batch = real_sample(state, key, k, batch_size, normalize, start, shift=shift)
         jax.debug.callback(lambda *a: seen.append([np.asarray(x) for x in a]), k, start, batch.obs)
         return batch
 
