@@ -168,7 +168,6 @@ def row_differences(got: list[dict], want: list[dict]) -> list[str]:
             bad = [i for i, (a, b) in enumerate(zip(g, w)) if a != b]
             problems += [f"{column}, row {i}: {g[i]} != recorded {w[i]} (an integer)" for i in bad]
             continue
-        g, w = np.asarray(g, np.float64), np.asarray(w, np.float64)
         problems += float_differences(g, w, column)
     return problems
 

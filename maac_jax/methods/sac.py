@@ -393,10 +393,8 @@ def make_sac_learner(config, env, critic_parts: CriticParts) -> Learner:
         mask = masks.of(avail)
         if mask is None:
             return m.target_entropy_fraction * jnp.log(jnp.full((n_agents,), float(n_actions)))
-        counts = jnp.sum(jnp.asarray(mask, jnp.float32), axis=-1)  # [..., A]
-        log_counts = jnp.log(jnp.maximum(counts, 1.0))
-        return m.target_entropy_fraction * (log_counts.reshape(-1, n_agents).mean(axis=0) if counts.ndim > 1
-                                            else log_counts)
+        counts = jnp.sum(jnp.asarray(mask, jnp.float32), axis=-1)  # [A] (static counts) or [B, A]
+        return m.target_entropy_fraction * jnp.log(jnp.maximum(counts, 1.0)).reshape(-1, n_agents).mean(axis=0)
 
     def init(k_pol, k_crit) -> ActorCriticState:
         dummy_obs = jnp.zeros((2, n_agents, obs_dim))
