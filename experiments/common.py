@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 import envs_jax
-from maac_jax import distributed
+from maac_jax import distributed, presets
 from maac_jax.checkpoint import CheckpointError
 from maac_jax.cli import add_arguments, explicit_fields, flat_fields, from_args
 from experiments import _early_signals
@@ -28,12 +28,14 @@ from maac_jax.sweep import GRID_FLAG, ZIP_FLAG, Sweep, from_axes, parse_axis
 from maac_jax.stopping import RunInterrupted, request_stop, stop_on_signals
 
 
-def build_parser(env: str, description: str) -> argparse.ArgumentParser:
+def build_parser(env: str, description: str, preset_line: str = "") -> argparse.ArgumentParser:
+    """The training command's parser; ``preset_line`` says which preset applies (shown by ``--preset``'s help)."""
     p = argparse.ArgumentParser(prog=command_of(env), description=description,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--method", default="maac", metavar="NAME",
                    help=f"training method, one of: {', '.join(METHODS)} (the options below show its defaults; "
                         "--method NAME --help lists NAME's)")
+    add_preset_argument(p, preset_line)
     p.add_argument("--n-episodes", type=int, default=RunOptions.n_episodes,
                    help="total episodes over all rollouts (rounded down to a multiple of --n-rollouts)")
     p.add_argument("--seeds", type=int, default=1, help="seeds trained together in one vmapped program")
@@ -49,6 +51,15 @@ def build_parser(env: str, description: str) -> argparse.ArgumentParser:
     add_sweep_arguments(p)
     add_process_arguments(p)
     return p
+
+
+def add_preset_argument(p: argparse.ArgumentParser, preset_line: str = "") -> None:
+    """``--preset paper|tuned`` (:mod:`maac_jax.presets`)."""
+    p.add_argument("--preset", choices=presets.PRESETS, default=None,
+                   help="the settings the options below start from: paper (each method's own defaults, the "
+                        "paper's and its authors' codes') or tuned (measured per environment family, "
+                        "docs/presets.md); default: paper on the paper's tasks, tuned elsewhere where measured"
+                        + (f". Here: {preset_line}" if preset_line else ""))
 
 
 def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
@@ -132,14 +143,28 @@ def main(env: str, description: str, argv=None, env_options=None, on_event=None,
             if _early_signals.pending:  # received while the script was importing
                 request_stop(_early_signals.pending[0])
                 raise RunInterrupted("stopped before the run started")
-            method = _method_from(argv, env, description)
-            defaults = default_config(env, method=method, **({"env_kwargs": env_kwargs} if env_kwargs else {}))
-            parser = build_parser(env, description)
+            method, preset = _method_from(argv, env, description)
+            try:
+                defaults = default_config(env, method=method, preset=preset,
+                                          **({"env_kwargs": env_kwargs} if env_kwargs else {}))
+            except ValueError as e:
+                build_parser(env, description).exit(2, f"error: {e}\n")
+            preset_line = presets.describe(preset, method, env, env_kwargs or ())
+            parser = build_parser(env, description, preset_line)
             to_kwargs = env_options(parser) if env_options else (lambda a: {})
             add_arguments(parser, defaults)
             args = parser.parse_args(argv)
+            if not args.resume:  # the preset's family can depend on the environment's options (--continuous)
+                kwargs = to_kwargs(args)
+                try:
+                    defaults = default_config(env, method=method, preset=preset, **({"env_kwargs": kwargs} if kwargs else {}))
+                except ValueError as e:
+                    parser.exit(2, f"error: {e}\n")
+                preset_line = presets.describe(preset, method, env, kwargs)
             processes = _processes(args, parser)
             started.append(_prepare(env, args, argv, defaults, to_kwargs, parser, processes))
+            if not args.resume:
+                print(f"settings: {preset_line}", file=sys.stderr)
             run_dir = started[0].train(on_event)
     except KeyboardInterrupt:
         print(f"interrupted; {_interrupted_where(started[0] if started else None)}", file=sys.stderr)
@@ -168,16 +193,19 @@ def command_of(env: str) -> str:
     return f"python -m experiments.{env}"
 
 
-def _method_from(argv, env, description) -> str:
-    """The ``--method`` given (the other options' defaults depend on it); unknown: exit 2."""
+def _method_from(argv, env, description) -> tuple[str, str | None]:
+    """The ``--method`` and ``--preset`` given (the other options' defaults depend on them); unknown: exit 2."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--method", default="maac")
+    pre.add_argument("--preset", default=None)
     known, _ = pre.parse_known_args(argv)
     try:
         get_method(known.method)
+        if known.preset is not None and known.preset not in presets.PRESETS:
+            raise ValueError(f"--preset: unknown preset {known.preset!r}; valid: {', '.join(presets.PRESETS)}")
     except ValueError as e:
         build_parser(env, description).exit(2, f"error: {e}\n")
-    return known.method
+    return known.method, known.preset
 
 
 def _interrupted_where(run) -> str:
@@ -319,6 +347,9 @@ def resume_overrides(parser, argv, args, env: str, run_dir=None, num_processes: 
     """
     given = explicit_options(parser, argv) - {"resume", "coordinator", "num_processes", "process_id"}
     config, options = read_run_config(run_dir or args.resume)  # CheckpointError: handled by the caller
+    if args.preset is not None:  # the preset chose the settings saved in the run's config.json
+        parser.exit(2, f"error: --resume continues {args.resume} with the settings saved in its config.json; "
+                       "--preset chooses a new run's settings\n")
     if given & {"sweep", "sweep_zip"}:  # the saved sweep again is a no-op; another is refused
         saved, asked = read_sweep(run_dir or args.resume), sweep_of(args)
         if saved != asked:

@@ -74,6 +74,7 @@ from maac_jax.sweep import settings_of
 from maac_jax.cli import add_arguments, explicit_fields
 from maac_jax.config import ENVS
 from maac_jax.methods import METHODS, default_config
+from maac_jax.presets import PRESETS
 from maac_jax.runner import RunOptions
 from maac_jax.stopping import stop_on_signals
 
@@ -114,6 +115,10 @@ def main(argv=None) -> int:
                         "--smax-map); required unless --resume or --plot-only")
     p.add_argument("--methods", nargs="+", default=None, metavar="NAME",
                    help=f"methods to compare, or 'all' (default: all = {' '.join(METHODS)})")
+    p.add_argument("--preset", choices=PRESETS, default=None,
+                   help="every method's settings: paper (their own defaults) or tuned (measured per environment "
+                        "family where measured, docs/presets.md); default: paper on the paper's tasks, tuned "
+                        "elsewhere for the methods measured there")
     p.add_argument("--variant", action="append", default=[], metavar="METHOD:FIELD=VALUE[,...]",
                    help="an extra curve: METHOD with changed settings, e.g. maac:tau=0.005 (repeatable)")
     add_host_arguments(p, "the comparison goes to OUT/compare/<env>/<time>/")
@@ -157,7 +162,7 @@ def main(argv=None) -> int:
             if not args.env:
                 raise ValueError("--env is required (one of: " + ", ".join(ENVS) + ")")
             entries = entries_from(args.methods or ["all"], args.variant)
-            configs = entry_configs(args.env, entries, explicit, to_kwargs(args), log=print)
+            configs = entry_configs(args.env, entries, explicit, to_kwargs(args), log=print, preset=args.preset)
             n_episodes = RunOptions.n_episodes if args.n_episodes is None else args.n_episodes
             check_final_episodes(args.final_episodes, [(e.label, c.n_rollouts, n_episodes)
                                                        for e, c in zip(entries, configs)])

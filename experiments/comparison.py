@@ -25,6 +25,7 @@ import numpy as np
 import envs_jax
 from experiments._analysis import Curves, final_stats, final_table_md, plot_curves, tail_length, whole_batches
 from experiments.common import add_checkpoint_arguments, add_tensorboard_flag
+from maac_jax import presets
 from maac_jax.checkpoint import Checkpointer
 from maac_jax.cli import all_fields
 from maac_jax.config import TrainConfig
@@ -127,19 +128,28 @@ def entries_from(methods: list[str], variants: list[str]) -> list[Entry]:
 
 
 def entry_configs(env: str, entries: list[Entry], explicit: dict, env_kwargs: dict,
-                  log=lambda s: None) -> list[TrainConfig]:
-    """Each entry's config: its method's defaults, the explicit options it uses, then its overrides.
+                  log=lambda s: None, preset: str | None = None) -> list[TrainConfig]:
+    """Each entry's config: its method's defaults under ``preset`` (:mod:`maac_jax.presets`; ``None``: each
+    method's default preset there; ``tuned``: the measured settings of the methods that have them, the
+    others' own, said by ``log``), the explicit options it uses, then its overrides.
 
     An explicit option that no entry uses is an error; one that only some use is reported by ``log``.
     """
-    configs, unused_by = [], {}
+    configs, unused_by, untuned = [], {}, []
     for e in entries:
         spec = get_method(e.method)
         used = {k: v for k, v in explicit.items() if k in spec.uses}
         for k in explicit.keys() - used.keys():
             unused_by.setdefault(k, []).append(e.label)
-        configs.append(default_config(env, method=e.method, **{**used, **dict(e.overrides)},
+        chosen = preset
+        if preset == "tuned" and presets.tuned_for(e.method, env, env_kwargs) is None:
+            chosen = "paper"
+            untuned.append(e.label)
+        configs.append(default_config(env, method=e.method, preset=chosen, **{**used, **dict(e.overrides)},
                                       env_kwargs=env_kwargs))
+    if untuned:
+        log(f"note: --preset tuned: no measured settings of {', '.join(untuned)} on the "
+            f"{presets.family_of(env, env_kwargs)} family (kept at their own defaults)")
     nobody = [k for k, labels in unused_by.items() if len(labels) == len(entries)]
     if nobody:
         raise ValueError(f"no compared method uses {', '.join('--' + k.replace('_', '-') for k in sorted(nobody))}")
@@ -586,7 +596,7 @@ def check_resume_args(args, argv_fields: dict) -> None:
     if fixed:
         raise ValueError("the configuration of a resumed experiment is fixed (only --n-episodes may change); "
                          f"remove {', '.join('--' + k.replace('_', '-') for k in fixed)}")
-    for name in ("methods", "variant", "sweep", "sweep_zip"):
+    for name in ("methods", "variant", "sweep", "sweep_zip", "preset"):
         if getattr(args, name, None):
             raise ValueError(f"--{name.replace('_', '-')} cannot change on --resume (the folder lists its methods "
                              "and sweep)")

@@ -26,9 +26,8 @@ if __name__ == "__main__":  # before the slow imports: a signal meanwhile reques
 
 import envs_jax  # noqa: E402
 from experiments.common import main as train_main  # noqa: E402
+from envs_jax.jaxmarl import SMAX_FAMILY  # noqa: E402
 from maac_jax.config import JAXMARL_PREFIX  # noqa: E402
-
-SMAX_FAMILY = ("SMAX", "HeuristicEnemySMAX", "LearnedPolicyEnemySMAX")
 
 
 def env_kwargs_of(env_kwargs_json: str | None, smax_map: str | None) -> dict:

@@ -113,6 +113,10 @@ def test_resume_refuses_options_it_cannot_honour(trained, capsys):
     with pytest.raises(SystemExit) as e:
         train_main("coop_nav", "", ["--resume", str(trained)])
     one_line_error(capsys, e.value.code, "is a ctc run")
+    for preset in ("paper", "tuned"):  # even the preset the run was made with: the saved settings are its own
+        with pytest.raises(SystemExit) as e:
+            train_main("ctc", ctc.__doc__, ["--resume", str(trained), "--preset", preset], env_options=ctc._env_options)
+        one_line_error(capsys, e.value.code, "--preset chooses a new run's settings", str(trained))
 
 
 def test_resume_honours_length_cadence_and_chunk_in_any_spelling(trained, tmp_path, capsys):

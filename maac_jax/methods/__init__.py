@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 
+from maac_jax import presets
 from maac_jax.config import ENV_DEFAULTS, TrainConfig, check_env_name
 from maac_jax.environment import build_env
 from maac_jax.methods import coma, critics, maac, maddpg
@@ -43,11 +44,21 @@ def get_method(name: str) -> MethodSpec:
     return METHODS[name]
 
 
-def default_config(env: str, method: str = "maac", **overrides) -> TrainConfig:
-    """The paper's setup for ``env`` and ``method`` with flat ``overrides`` applied (shared fields and the
-    method's own, by name; a field the method does not have is a ``ValueError`` naming it)."""
-    return get_method(method).make_config(env=env, **{**env_defaults(env, overrides.get("env_kwargs", ())),
-                                                       **overrides})
+def default_config(env: str, method: str = "maac", preset: str | None = None, **overrides) -> TrainConfig:
+    """The setup of ``method`` on ``env`` under ``preset`` (:mod:`maac_jax.presets`; ``None``: the one that
+    applies there by default: the paper's on its tasks, else the measured one where there is one) with
+    flat ``overrides`` applied (shared fields and the method's own, by name; a field the method does not
+    have is a ``ValueError`` naming it).  A preset's field that the overrides make ignored (a tuned
+    ``reward_scale`` under ``auto_entropy on``) is left at the method's default."""
+    env_kwargs = overrides.get("env_kwargs", ())
+    spec = get_method(method)
+    chosen = presets.preset_fields(preset, method, env, env_kwargs)
+    base = {**env_defaults(env, env_kwargs), **overrides}
+    if chosen:
+        ignored = spec.make_config(env=env, **{**chosen, **base}).method.ignored_fields(
+            presets.family_continuous(env, env_kwargs))
+        chosen = {k: v for k, v in chosen.items() if k not in ignored}
+    return spec.make_config(env=env, **{**chosen, **base})
 
 
 def env_defaults(env: str, env_kwargs=()) -> dict:
