@@ -56,10 +56,18 @@ _PAPER_ABLATION = ("results/README.md, 'Rover-Tower ablation' (results/rover_tow
                    "paper's settings' 6.2 +- 0.1 on Rover-Tower, -51.2 +- 0.9 against -63.8 +- 0.6 on "
                    "Cooperative Navigation, episodes 2,401-2,880, 2 seeds")
 
+# Two compiled sweeps of MAAC on JaxMARL's MPE spread (issue 31 item 5), 2 seeds, 3,000 episodes (75,000 steps).
+_MPE_SWEEP = ("results/README.md, 'JaxMARL MPE: MAAC's settings measured' (results/jaxmarl_mpe_presets): "
+              "-15.19 against the paper's settings' -22.60 on MPE_simple_spread_v3, episodes 2,701-3,000, 2 seeds "
+              "(a grid of tau x learning rates x reward scale at 4 update iterations, then gamma x reward scale at 12)")
+
 # family -> method -> its measured settings.
 TUNED: dict[str, dict[str, Tuned]] = {
     "paper": {
         "maac": Tuned(dict(tau=0.01, pi_lr=0.01, q_lr=0.01, gamma=0.95, num_updates=12), _PAPER_ABLATION),
+    },
+    "jaxmarl-mpe": {
+        "maac": Tuned(dict(tau=0.01, pi_lr=0.01, q_lr=0.01, gamma=0.95, num_updates=12), _MPE_SWEEP),
     },
 }
 

@@ -141,3 +141,19 @@ def test_a_run_says_its_settings(tmp_path, capsys):
     (run,) = (tmp_path / "ctc").iterdir()
     saved = json.loads((run / "config.json").read_text())["config"]
     assert saved["method"]["tau"] == 0.01 and saved["num_updates"] == 12 and saved["method"]["gamma"] == 0.95
+
+
+# The jaxmarl-mpe sweep's best (docs/presets.md, results/jaxmarl_mpe_presets), written out here.
+MPE_SWEEP_BEST = dict(tau=0.01, pi_lr=0.01, q_lr=0.01, gamma=0.95, num_updates=12)
+
+
+def test_jaxmarl_mpe_defaults_to_its_measured_settings_for_maac_only():
+    env = "jaxmarl:MPE_simple_spread_v3"
+    config = default_config(env)
+    got = {k: (config.num_updates if k == "num_updates" else getattr(config.method, k)) for k in MPE_SWEEP_BEST}
+    assert got == MPE_SWEEP_BEST and config.method.reward_scale == 100.0 and config.episode_length == 25
+    paper = default_config(env, preset="paper")
+    assert paper.method == MAACConfig() and paper.num_updates == 4 and paper.episode_length == 25
+    assert default_config(env, method="maddpg").method == MADDPGConfig()
+    assert presets.default_preset("maac", "jaxmarl:MPE_simple_tag_v3") == "tuned"
+    assert presets.default_preset("maac_uniform", env) == "paper"
