@@ -157,3 +157,18 @@ def test_jaxmarl_mpe_defaults_to_its_measured_settings_for_maac_only():
     assert default_config(env, method="maddpg").method == MADDPGConfig()
     assert presets.default_preset("maac", "jaxmarl:MPE_simple_tag_v3") == "tuned"
     assert presets.default_preset("maac_uniform", env) == "paper"
+
+
+def test_every_tuned_entry_names_runs_that_are_in_the_repository():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    for family, methods in presets.TUNED.items():
+        assert family in presets.FAMILIES
+        for method, tuned in methods.items():
+            folders = [f.rstrip(".") for f in re.findall(r"results/[\w/.]+", tuned.source)]
+            assert folders, (family, method)
+            for folder in folders:
+                assert (root / folder).exists(), (family, method, folder)
+            assert (root / "docs" / "presets.md").read_text().count(f"| `{family}` |") == 1
