@@ -61,13 +61,24 @@ _MPE_SWEEP = ("results/README.md, 'JaxMARL MPE: MAAC's settings measured' (resul
               "-15.19 against the paper's settings' -22.60 on MPE_simple_spread_v3, episodes 2,701-3,000, 2 seeds "
               "(a grid of tau x learning rates x reward scale at 4 update iterations, then gamma x reward scale at 12)")
 
+# MAAC's MPE choice against their own (paper) settings, one program per method (experiments.compare), 2 seeds x 3,000
+# episodes: the only alternative measured for them.
+_MPE_SAC_BASELINES = ("results/README.md, 'JaxMARL MPE: MAAC's settings measured' (results/jaxmarl_mpe_presets/"
+                      "sac_baselines_{method}): MAAC's chosen settings against the method's own on "
+                      "MPE_simple_spread_v3, {tuned} against {paper}, episodes 2,701-3,000, 2 seeds")
+_MPE_BEST = dict(tau=0.01, pi_lr=0.01, q_lr=0.01, gamma=0.95, num_updates=12)
+
 # family -> method -> its measured settings.
 TUNED: dict[str, dict[str, Tuned]] = {
     "paper": {
         "maac": Tuned(dict(tau=0.01, pi_lr=0.01, q_lr=0.01, gamma=0.95, num_updates=12), _PAPER_ABLATION),
     },
     "jaxmarl-mpe": {
-        "maac": Tuned(dict(tau=0.01, pi_lr=0.01, q_lr=0.01, gamma=0.95, num_updates=12), _MPE_SWEEP),
+        "maac": Tuned(dict(_MPE_BEST), _MPE_SWEEP),
+        "maac_uniform": Tuned(dict(_MPE_BEST), _MPE_SAC_BASELINES.format(method="maac_uniform", tuned="-15.82 +- 0.07",
+                                                                         paper="-23.35 +- 0.81")),
+        "maddpg_sac": Tuned(dict(_MPE_BEST), _MPE_SAC_BASELINES.format(method="maddpg_sac", tuned="-16.92 +- 0.16",
+                                                                       paper="-23.63 +- 1.34")),
     },
 }
 

@@ -147,7 +147,7 @@ def test_a_run_says_its_settings(tmp_path, capsys):
 MPE_SWEEP_BEST = dict(tau=0.01, pi_lr=0.01, q_lr=0.01, gamma=0.95, num_updates=12)
 
 
-def test_jaxmarl_mpe_defaults_to_its_measured_settings_for_maac_only():
+def test_jaxmarl_mpe_defaults_to_its_measured_settings():
     env = "jaxmarl:MPE_simple_spread_v3"
     config = default_config(env)
     got = {k: (config.num_updates if k == "num_updates" else getattr(config.method, k)) for k in MPE_SWEEP_BEST}
@@ -156,7 +156,10 @@ def test_jaxmarl_mpe_defaults_to_its_measured_settings_for_maac_only():
     assert paper.method == MAACConfig() and paper.num_updates == 4 and paper.episode_length == 25
     assert default_config(env, method="maddpg").method == MADDPGConfig()
     assert presets.default_preset("maac", "jaxmarl:MPE_simple_tag_v3") == "tuned"
-    assert presets.default_preset("maac_uniform", env) == "paper"
+    for method in ("maac_uniform", "maddpg_sac"):  # MAAC's choice measured against their own settings
+        tuned = default_config(env, method=method)
+        assert tuned.method.tau == 0.01 and tuned.method.gamma == 0.95 and tuned.num_updates == 12
+    assert presets.default_preset("coma_sac", env) == "paper" and presets.default_preset("coma", env) == "paper"
 
 
 def test_every_tuned_entry_names_runs_that_are_in_the_repository():
