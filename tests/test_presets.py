@@ -162,7 +162,7 @@ def test_jaxmarl_mpe_defaults_to_its_measured_settings():
     assert presets.default_preset("coma_sac", env) == "paper" and presets.default_preset("coma", env) == "paper"
 
 
-def test_every_tuned_entry_names_runs_that_are_in_the_repository():
+def test_every_tuned_entry_names_runs_in_the_repository_and_has_its_row_in_the_docs():
     import re
     from pathlib import Path
 
@@ -174,4 +174,6 @@ def test_every_tuned_entry_names_runs_that_are_in_the_repository():
             assert folders, (family, method)
             for folder in folders:
                 assert (root / folder).exists(), (family, method, folder)
-            assert (root / "docs" / "presets.md").read_text().count(f"| `{family}` |") == 1
+            rows = [line for line in (root / "docs" / "presets.md").read_text().splitlines()
+                    if line.startswith(f"| `{family}` |") and f"`{method}`" in line]
+            assert len(rows) == 1, (family, method)  # its row in the table
