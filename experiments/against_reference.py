@@ -40,8 +40,10 @@ OUR_COLUMN = {"return": "mean_episode_return", "win_rate": "win_rate"}
 
 
 def _labelled(spec: str) -> tuple[Path, str]:
-    path, _, label = spec.rpartition(":") if ":" in spec else (spec, "", "")
-    return Path(path or spec), label or Path(path or spec).name
+    path, sep, label = spec.rpartition(":")
+    if not sep:
+        path, label = spec, ""
+    return Path(path), label or Path(path).name
 
 
 def read_reference(folder: Path, metric: str) -> dict:

@@ -144,23 +144,13 @@ def main(env: str, description: str, argv=None, env_options=None, on_event=None,
                 request_stop(_early_signals.pending[0])
                 raise RunInterrupted("stopped before the run started")
             method, preset = _method_from(argv, env, description)
-            try:
-                defaults = default_config(env, method=method, preset=preset,
-                                          **({"env_kwargs": env_kwargs} if env_kwargs else {}))
-            except ValueError as e:
-                build_parser(env, description).exit(2, f"error: {e}\n")
-            preset_line = presets.describe(preset, method, env, env_kwargs or ())
+            defaults, preset_line = _preset_defaults(env, method, preset, env_kwargs, build_parser(env, description))
             parser = build_parser(env, description, preset_line)
             to_kwargs = env_options(parser) if env_options else (lambda a: {})
             add_arguments(parser, defaults)
             args = parser.parse_args(argv)
-            if not args.resume:  # the preset's family can depend on the environment's options (--continuous)
-                kwargs = to_kwargs(args)
-                try:
-                    defaults = default_config(env, method=method, preset=preset, **({"env_kwargs": kwargs} if kwargs else {}))
-                except ValueError as e:
-                    parser.exit(2, f"error: {e}\n")
-                preset_line = presets.describe(preset, method, env, kwargs)
+            if not args.resume and to_kwargs(args) != (env_kwargs or {}):  # the family can depend on --continuous
+                defaults, preset_line = _preset_defaults(env, method, preset, to_kwargs(args), parser)
             processes = _processes(args, parser)
             started.append(_prepare(env, args, argv, defaults, to_kwargs, parser, processes))
             if not args.resume:
@@ -194,18 +184,27 @@ def command_of(env: str) -> str:
 
 
 def _method_from(argv, env, description) -> tuple[str, str | None]:
-    """The ``--method`` and ``--preset`` given (the other options' defaults depend on them); unknown: exit 2."""
+    """The ``--method`` and ``--preset`` given (the other options' defaults depend on them); an unknown
+    method: exit 2 (an unknown preset: :func:`_preset_defaults`)."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--method", default="maac")
     pre.add_argument("--preset", default=None)
     known, _ = pre.parse_known_args(argv)
     try:
         get_method(known.method)
-        if known.preset is not None and known.preset not in presets.PRESETS:
-            raise ValueError(f"--preset: unknown preset {known.preset!r}; valid: {', '.join(presets.PRESETS)}")
     except ValueError as e:
         build_parser(env, description).exit(2, f"error: {e}\n")
     return known.method, known.preset
+
+
+def _preset_defaults(env, method, preset, env_kwargs, parser):
+    """``(defaults, the line saying which preset applies)`` of ``method`` on ``env``; a preset that cannot
+    apply (unknown, or ``tuned`` where nothing was measured): exit 2 with its one line."""
+    try:
+        defaults = default_config(env, method=method, preset=preset, **({"env_kwargs": env_kwargs} if env_kwargs else {}))
+    except ValueError as e:
+        parser.exit(2, f"error: {e}\n")
+    return defaults, presets.describe(preset, method, env, env_kwargs or ())
 
 
 def _interrupted_where(run) -> str:

@@ -60,6 +60,10 @@ import time
 import types
 from pathlib import Path
 
+import jax
+import numpy as np
+import yaml
+
 DEFAULT_DIR = "/tmp/ref/JaxMARL"
 OUR_MPE_EPISODE = 25  # our MPE episodes (JaxMARL's max_steps): the unit of `return` on MPE
 
@@ -106,8 +110,6 @@ class Recorder:
 
 
 def _scalar(v):
-    import numpy as np
-
     a = np.asarray(v)
     return float(a.mean()) if a.size else float("nan")
 
@@ -127,8 +129,6 @@ _FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")  # what YAML 1.1 leav
 
 def read_config(path: Path) -> dict:
     """The yaml config as hydra reads it (YAML 1.2 floats such as ``1e-3``)."""
-    import yaml
-
     def fix(v):
         if isinstance(v, dict):
             return {k: fix(x) for k, x in v.items()}
@@ -167,8 +167,6 @@ def config_for(checkout: Path, script: Script, seed: int, total_timesteps: int, 
 
 def train_for(module, script: Script, config: dict):
     """``(train, key)``: the script's ``train`` and the key its ``main`` gives it for ``config['SEED']``."""
-    import jax
-
     key = jax.random.PRNGKey(int(config["SEED"]))
     if script.keys == "split":
         return module.make_train(config), jax.random.split(key, 1)[0]
@@ -192,8 +190,6 @@ def our_units(script: Script, metric: dict, n_agents: int) -> dict:
 
 def run_seed(module, script: Script, config: dict, recorder: Recorder) -> tuple[list[dict], float, float]:
     """Trains one seed; returns its rows, compile seconds and run seconds."""
-    import jax
-
     train, key = train_for(module, script, config)
     t0 = time.perf_counter()
     compiled = jax.jit(train).lower(key).compile()
